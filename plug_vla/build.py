@@ -47,6 +47,7 @@ def select(kind: str, registry: Registry[Any], node: Mapping[str, Any] | None) -
     if node is None:
         raise ConfigError(f"{kind}: missing (choose one with {kind}=<name>; see `plug-vla list {kind}s`)")
     d = _plain(node)
+    d.pop("fetch", None)  # where ``pretrained`` comes from: read by the training preflight, not the component
     name = d.pop("name", None)
     if not name:
         raise ConfigError(f"{kind}.name: required (one of: {', '.join(registry.names())})")
@@ -141,7 +142,26 @@ def validate_recipe(cfg: Mapping[str, Any]) -> list[str]:
         entry = reg.entry(sel.name)
         lines.append(f"{kind:<11} {sel.name:<18} {entry.dist} {entry.version}  {type(sel.config).__name__} ok")
     from plug_vla.policy import OptimConfig
+    from plug_vla.strategies import make_strategy, strategy_kwargs
+    from plug_vla.train import SECTIONS, missing_inputs
 
     bind(OptimConfig, cfg.get("optim") or {}, where="optim")
     lines.append("optim       bound ok")
+    bound = {key: bind(cls, cfg.get(key) or {}, where=key) for key, cls in SECTIONS.items()}
+    lines.append(f"{'/'.join(SECTIONS)}  bound ok")
+    strategy = bound["trainer"].strategy
+    if isinstance(strategy, Mapping):
+        name, kw = strategy_kwargs(strategy)
+        built = make_strategy(strategy)  # the Lightning strategy object itself (no process group yet)
+        lines.append(f"strategy    {name:<18} {type(built).__name__} ({', '.join(sorted(kw)) or 'defaults'}) ok")
+    if cfg.get("sim"):
+        from plug_vla.registry import SIMS
+
+        sim = select("sim", SIMS, cfg["sim"])
+        lines.append(f"sim         {sim.name:<18} {type(sim.config).__name__} ok")
+    missing = missing_inputs(cfg, bound["data"])
+    for m in missing:
+        lines.append(f"missing     {m}")
+    if not missing:
+        lines.append("inputs      every dataset and pretrained folder is on disk")
     return lines

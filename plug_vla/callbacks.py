@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +43,7 @@ class SimEvalCallback(L.Callback):
         self.video = video
         self.done_steps: list[int] = []
         self.history: list[dict[str, Any]] = []
+        self.waits: list[dict[str, Any]] = []  # ranks > 0: each evaluation they waited for (not saved)
 
     # -- state survives resume --------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -85,7 +87,7 @@ class SimEvalCallback(L.Callback):
             table = success_table(recs)["policy"]
             rate = float(table["success"])
             row = {"step": step, "success_rate": rate, "episodes": len(recs),
-                   "mean_steps": float(np.mean([r.steps for r in recs]))}
+                   "mean_steps": float(np.mean([r.steps for r in recs])), "rank": trainer.global_rank}
             self.history.append(row)
             (out / f"step{step:07d}.json").write_text(json.dumps({"row": row, "table": table}, indent=1))
             for logger in trainer.loggers:
@@ -94,7 +96,12 @@ class SimEvalCallback(L.Callback):
             log.info("sim eval at step %d: success %.1f%% over %d episodes", step, 100 * rate, len(recs))
         self.done_steps.append(step)
         if trainer.world_size > 1:
+            t0 = time.perf_counter()
             trainer.strategy.barrier("sim_eval")
+            if not trainer.is_global_zero:
+                waited = time.perf_counter() - t0
+                self.waits.append({"step": step, "rank": trainer.global_rank, "waited_s": round(waited, 3)})
+                log.info("rank %d waited %.1f s for the sim eval at step %d", trainer.global_rank, waited, step)
 
     @staticmethod
     def _log_video(logger: Any, path: Path, step: int) -> None:
@@ -108,3 +115,59 @@ class SimEvalCallback(L.Callback):
             import wandb
 
             logger.experiment.log({"eval/video": wandb.Video(str(path), format="mp4"), "trainer/global_step": step})
+
+
+def _step_of(line: str) -> float:
+    try:
+        return float(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):
+        return float("inf")
+
+
+class StepLog(L.Callback):
+    """One JSON line per training batch in ``<run>/steps.jsonl``: step, loss, learning rates, and with
+    ``batches`` the episode and frame ids of every sample.
+
+    It is the record exact resume is checked against. On resume the lines after the checkpoint's
+    step are dropped (those steps are redone), so the file always reads as one uninterrupted run.
+    """
+
+    def __init__(self, path: str | Path, batches: bool = False) -> None:
+        self.path = Path(path)
+        self.batches = batches
+        self._pending: dict[str, Any] = {}
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not trainer.is_global_zero:
+            return
+        step = trainer.global_step
+        if self.path.exists():
+            lines = self.path.read_text().splitlines()
+            kept = [ln for ln in lines if _step_of(ln) <= step]  # a line cut by a crash reads as step inf
+            if len(kept) != len(lines):
+                log.info("step log: %d lines after step %d dropped (redone after resume)", len(lines) - len(kept), step)
+            from plug_vla.io import atomic_write_text
+
+            atomic_write_text(self.path, "".join(ln + "\n" for ln in kept))
+
+    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int) -> None:
+        from plug_vla.data.datamodule import split_cotrain_batch
+
+        vla, _ = split_cotrain_batch(batch)
+        rec: dict[str, Any] = {"lr": [float(g["lr"]) for g in trainer.optimizers[0].param_groups]}
+        if self.batches:
+            for key, name in (("episode_index", "episodes"), ("frame_index", "frames"), ("dataset_index", "datasets")):
+                if key in vla:
+                    rec[name] = [int(x) for x in vla[key].reshape(-1).tolist()]
+        self._pending = rec
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        if not trainer.is_global_zero:
+            return
+        loss = outputs.get("loss") if isinstance(outputs, dict) else outputs
+        rec = {"step": int(trainer.global_step), "epoch": int(trainer.current_epoch), "batch": int(batch_idx),
+               "loss": None if loss is None else float(loss.detach()), **self._pending}
+        rec["skipped"] = loss is None  # a non-finite loss with optim.nonfinite=skip
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec) + "\n")

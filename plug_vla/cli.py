@@ -343,7 +343,8 @@ def _extra_commands() -> list[Any]:
     """Subcommands living beside their feature (data tools, tokenizer, server, importers)."""
     out = []
     for mod, attr in (("plug_vla.data.cli", "add_parser"), ("plug_vla.heads.cli", "add_parser"),
-                      ("plug_vla.serve.cli", "add_parser"), ("plug_vla.importers.cli", "add_parser")):
+                      ("plug_vla.serve.cli", "add_parser"), ("plug_vla.importers.cli", "add_parser"),
+                      ("plug_vla.predict", "add_parser")):
         try:
             m = __import__(mod, fromlist=[attr])
         except ImportError:

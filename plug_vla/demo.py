@@ -13,6 +13,7 @@ import csv
 import functools
 import json
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,10 @@ class DemoConfig:
     workers: int = 2
     overrides: list[str] = field(default_factory=list)
     reuse_dataset: bool = True
+    # every scene is recorded once per instruction: with one instruction per scene a policy can
+    # tell the goal from the cube layout it memorised and never learns to read the instruction
+    # (measured: 14% held-out success, and the other-instruction control at the same 14%)
+    paired_scenes: bool = True
 
 
 def _log(msg: str) -> None:
@@ -57,10 +62,23 @@ def record(cfg: DemoConfig, sim_node: dict[str, Any]) -> Path:
         import shutil
 
         shutil.rmtree(root)
+    env = make_sim(sim_node)
+    n_tasks = len(env.tasks())
+    env.close()
+    seeds: Iterable[int] = range(DATA_SEED0, DATA_SEED0 + 10 * cfg.episodes)
+    tasks: list[int] | None = None
+    if cfg.paired_scenes and n_tasks > 1:
+        seeds = [s for s in seeds for _ in range(n_tasks)]  # scene s once with each instruction
+        tasks = list(range(n_tasks))
     _log(f"recording {cfg.episodes} expert episodes -> {root}")
     report = record_dataset(
-        functools.partial(make_sim, sim_node), root=root, repo_id="local/demo_pick", episodes=cfg.episodes,
-        seeds=range(DATA_SEED0, DATA_SEED0 + 10 * cfg.episodes), workers=cfg.workers,
+        functools.partial(make_sim, sim_node),
+        root=root,
+        repo_id="local/demo_pick",
+        episodes=cfg.episodes,
+        seeds=seeds,
+        tasks=tasks,
+        workers=cfg.workers,
     )
     _log(f"dataset: {report}")
     return root
@@ -87,7 +105,9 @@ def plot(run_dir: Path, table: dict[str, Any], out: Path) -> Path | None:
     axes[0].set_ylabel("train L1 loss (normalized)")
     axes[0].set_title("training loss")
     names = list(table)
-    axes[1].bar([LABELS.get(n, n).replace("control: ", "") for n in names], [100 * table[n]["success"] for n in names])
+    axes[1].bar(
+        [LABELS.get(n, n).replace("control: ", "") for n in names], [100 * table[n]["success"] for n in names]
+    )
     axes[1].set_ylabel("success %")
     axes[1].set_ylim(0, 100)
     axes[1].set_title("held-out closed-loop success")
@@ -117,7 +137,11 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         import shutil
 
         shutil.rmtree(run_dir)
-    ov = [*cfg.overrides, f"++data.datasets=[{{root: '{root}', repo_id: local/demo_pick}}]", f"++run.dir='{run_dir}'"]
+    ov = [
+        *cfg.overrides,
+        f"++data.datasets=[{{root: '{root}', repo_id: local/demo_pick}}]",
+        f"++run.dir='{run_dir}'",
+    ]
     recipe = resolve(compose_recipe(cfg.recipe, ov))
     result = train(recipe)
     t_train = time.perf_counter() - t0 - t_data
@@ -136,8 +160,14 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             video = str(out / f"rollout_{actor}.mp4") if i == 0 and actor in ("policy", "expert") else None
             jobs.append(Job(seed=s, task=i % n_tasks, actor=actor, video=video))
     _log(f"evaluating {len(seeds)} held-out seeds x 4 actors on {cfg.workers} workers")
-    recs = run_jobs(jobs, sim_node, policy_dir=policy_dir, workers=cfg.workers, desc="demo eval",
-                    replan_every=recipe.get("eval", {}).get("replan_every"))
+    recs = run_jobs(
+        jobs,
+        sim_node,
+        policy_dir=policy_dir,
+        workers=cfg.workers,
+        desc="demo eval",
+        replan_every=recipe.get("eval", {}).get("replan_every"),
+    )
     save_records(recs, out / "eval")
     table = success_table(recs)
     plot_path = plot(run_dir, table, out / "demo_plot.png")
@@ -148,8 +178,17 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     rate = table["policy"]["success"]
     print(f"SUCCESS RATE (trained policy, {table['policy']['n']} held-out episodes): {100 * rate:.1f}%")
     print(f"video: {out / 'rollout_policy.mp4'}   plot: {plot_path}   policy: {policy_dir}")
-    print(f"time: data {t_data:.0f}s, train {t_train:.0f}s, eval {wall - t_data - t_train:.0f}s, total {wall:.0f}s")
-    summary = {"success_rate": rate, "table": table, "policy_dir": policy_dir, "wall_s": wall,
-               "data_s": t_data, "train_s": t_train, "seeds": seeds}
+    print(
+        f"time: data {t_data:.0f}s, train {t_train:.0f}s, eval {wall - t_data - t_train:.0f}s, total {wall:.0f}s"
+    )
+    summary = {
+        "success_rate": rate,
+        "table": table,
+        "policy_dir": policy_dir,
+        "wall_s": wall,
+        "data_s": t_data,
+        "train_s": t_train,
+        "seeds": seeds,
+    }
     (out / "demo_summary.json").write_text(json.dumps(summary, indent=1))
     return summary

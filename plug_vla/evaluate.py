@@ -311,8 +311,8 @@ def run_jobs(
     bar = tqdm(total=len(jobs), desc=desc, disable=not show_progress, dynamic_ncols=True)
 
     def tick(rec: EpisodeRecord) -> None:
+        bar.set_postfix_str(f"{rec.actor} ok={rec.success}", refresh=False)  # one redraw per episode
         bar.update(1)
-        bar.set_postfix_str(f"{rec.actor} ok={rec.success}")
 
     try:
         if workers <= 0 or len(jobs) <= 1:

@@ -32,11 +32,28 @@ def set_fault_hook(hook: Callable[[str], None] | None) -> None:
     _FAULT_HOOK = hook
 
 
+# Named points, in the order a checkpoint save passes them (``before_latest`` is the checkpoint
+# callback's, after the directory is in place and before the ``latest`` pointer moves).
+FAULT_POINTS = ("after_write", "after_fsync", "before_rename", "after_rename", "before_latest")
+_FAULT_COUNTS: dict[str, int] = {}
+
+
 def fault_point(name: str) -> None:
+    """A place where tests crash the process for real.
+
+    ``PLUG_VLA_FAULT_AT=<name>`` SIGKILLs this process the first time it reaches ``name``;
+    ``<name>:<n>`` the n-th time (the second checkpoint save, say, so that a previous one exists).
+    """
     if _FAULT_HOOK is not None:
         _FAULT_HOOK(name)
     env = os.environ.get("PLUG_VLA_FAULT_AT")
-    if env and env == name:
+    if not env:
+        return
+    want, _, nth = env.partition(":")
+    if want != name:
+        return
+    _FAULT_COUNTS[name] = _FAULT_COUNTS.get(name, 0) + 1
+    if _FAULT_COUNTS[name] == int(nth or 1):
         os.kill(os.getpid(), 9)
 
 
@@ -92,6 +109,20 @@ def verify_manifest(path: Path) -> dict:
     return manifest
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    rc = fn(at_fdcwd, os.fsencode(str(a)), at_fdcwd, os.fsencode(str(b)), rename_exchange)
+    return rc == 0
+
+
 @contextlib.contextmanager
 def atomic_dir(final: Path, overwrite: bool = True) -> Iterator[Path]:
     """Yield a temporary sibling to write into; on success fsync, manifest, and rename to ``final``."""
@@ -106,13 +137,18 @@ def atomic_dir(final: Path, overwrite: bool = True) -> Iterator[Path]:
         fsync_tree(tmp)
         fault_point("after_fsync")
         old = None
-        if final.exists():
-            if not overwrite:
-                raise FileExistsError(final)
-            old = final.parent / f"{TMP_PREFIX}old-{final.name}-{os.getpid()}-{time.monotonic_ns()}"
-            os.replace(final, old)
+        if final.exists() and not overwrite:
+            raise FileExistsError(final)
         fault_point("before_rename")
-        os.replace(tmp, final)
+        if final.exists():
+            if _exchange(tmp, final):  # one atomic step: `final` is the old or the new, never missing
+                old = tmp
+            else:  # no renameat2: a short window in which `final` is missing (the old one kept aside)
+                old = final.parent / f"{TMP_PREFIX}old-{final.name}-{os.getpid()}-{time.monotonic_ns()}"
+                os.replace(final, old)
+                os.replace(tmp, final)
+        else:
+            os.replace(tmp, final)
         fault_point("after_rename")
         fd = os.open(final.parent, os.O_RDONLY)
         try:
@@ -127,10 +163,16 @@ def atomic_dir(final: Path, overwrite: bool = True) -> Iterator[Path]:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write a small file (a ``latest`` pointer) atomically."""
+    """Write a small file (a ``latest`` pointer) atomically: temp file, fsync, rename, fsync the dir."""
+    path = Path(path)
     tmp = path.parent / f"{TMP_PREFIX}{path.name}-{os.getpid()}"
     with open(tmp, "w") as f:
         f.write(text)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

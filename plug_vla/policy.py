@@ -11,6 +11,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -63,6 +64,20 @@ class NonFiniteLossError(FloatingPointError):
     pass
 
 
+def inject_nan_fault(batch: dict[str, Any], step: int, embodiment: Embodiment) -> dict[str, Any]:
+    """Tests only: ``PLUG_VLA_FAULT_NAN_AT=<step>`` puts a NaN into the first sample's state at that
+    optimizer step (1-based, as checkpoints and logs count), to prove the NaN guards end to end."""
+    at = os.environ.get("PLUG_VLA_FAULT_NAN_AT")
+    if not at or int(at) != step:
+        return batch
+    key = next(k.key for k in embodiment.state_keys() if k.key in batch)
+    x = batch[key].clone()
+    x[0] = float("nan")
+    batch[key] = x
+    log.warning("fault injection: NaN in %s of sample 0 at step %d", key, step)
+    return batch
+
+
 class VLAPolicy(L.LightningModule):
     def __init__(
         self,
@@ -79,6 +94,7 @@ class VLAPolicy(L.LightningModule):
         self.optim = optim or OptimConfig()
         self.meta = meta
         self.skipped_steps: list[dict[str, Any]] = []
+        self._last_episodes: list[int] = []
         # plain data only: checkpoints must load with torch.load(weights_only=True)
         self.save_hyperparameters({"optim": dataclasses.asdict(self.optim),
                                    "meta": dataclasses.asdict(meta) if meta is not None else None})
@@ -95,11 +111,20 @@ class VLAPolicy(L.LightningModule):
         return out.loss, out.metrics
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor | None:
-        obs, target = self.encode(batch)
+        from plug_vla.data.datamodule import split_cotrain_batch
+
+        vla_batch, vlm_batch = split_cotrain_batch(batch)
+        vla_batch = inject_nan_fault(dict(vla_batch), self.global_step + 1, self.embodiment)
+        obs, target = self.encode(vla_batch)
+        self._last_episodes = [] if obs.episode_index is None else sorted(set(obs.episode_index.tolist()))
         loss, metrics = self.compute_loss(obs, target)
+        if vlm_batch is not None:  # VLM co-training: loss = action loss + loss_scale * VLM loss (StarVLA)
+            vlm_loss = self.backbone.vlm_loss(vlm_batch["image"], list(vlm_batch["prompt"]), list(vlm_batch["answer"]))
+            metrics = {**metrics, "vla_loss": loss.detach(), "vlm_loss": vlm_loss.detach()}
+            loss = loss + float(vlm_batch["loss_scale"]) * vlm_loss
         if not torch.isfinite(loss):
-            eps = [] if obs.episode_index is None else sorted(set(obs.episode_index.tolist()))
-            rec = {"step": int(self.global_step), "loss": float(loss.detach()), "episodes": eps}
+            eps = self._last_episodes
+            rec = {"step": int(self.global_step) + 1, "loss": float(loss.detach()), "episodes": eps}
             log.warning("non-finite loss at step %d (episodes %s): %s", rec["step"], eps, self.optim.nonfinite)
             self.skipped_steps.append(rec)
             if self.optim.nonfinite == "stop":
@@ -120,11 +145,13 @@ class VLAPolicy(L.LightningModule):
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         bad = [n for n, p in self.named_parameters() if p.grad is not None and not torch.isfinite(p.grad).all()]
         if bad:
-            log.warning("non-finite gradient at step %d in %s: zeroing this step", self.global_step, bad[:3])
-            self.skipped_steps.append({"step": int(self.global_step), "grad": bad[:3]})
+            step, eps = int(self.global_step) + 1, self._last_episodes
+            log.warning("non-finite gradient at step %d (episodes %s) in %s: %s", step, eps, bad[:3],
+                        self.optim.nonfinite)
+            self.skipped_steps.append({"step": step, "grad": bad[:3], "episodes": eps})
             if self.optim.nonfinite == "stop":
-                raise NonFiniteLossError(f"non-finite gradients at step {self.global_step}: {bad[:3]}")
-            optimizer.zero_grad(set_to_none=True)
+                raise NonFiniteLossError(f"non-finite gradients at step {step}, episodes {eps}: {bad[:3]}")
+            optimizer.zero_grad(set_to_none=True)  # no update from this batch
 
     # -- optimisation ------------------------------------------------------------------------------
     def configure_optimizers(self) -> Any:
@@ -136,7 +163,7 @@ class VLAPolicy(L.LightningModule):
         lrs = {"backbone": o.backbone_lr or o.lr, "head": o.head_lr or o.lr}
         params = [{"params": ps, "lr": lrs[k], "name": k} for k, ps in groups.items() if ps]
         opt = torch.optim.AdamW(params, lr=o.lr, betas=o.betas, eps=o.eps, weight_decay=o.weight_decay)
-        total = o.total_steps or (self.trainer.max_steps if self._trainer is not None else 0) or 1
+        total = o.total_steps or self._schedule_steps()
         total = max(int(total), 1)
 
         def factor(step: int) -> float:
@@ -151,6 +178,16 @@ class VLAPolicy(L.LightningModule):
 
         sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    def _schedule_steps(self) -> int:
+        """Optimizer steps the schedule spans: max_steps, or epochs x batches / accumulation when
+        training runs by epochs (max_steps = -1), as Lightning estimates it."""
+        if self._trainer is None:
+            return 1
+        if self.trainer.max_steps and self.trainer.max_steps > 0:
+            return int(self.trainer.max_steps)
+        est = self.trainer.estimated_stepping_batches
+        return int(est) if math.isfinite(est) else 1
 
     # -- inference ---------------------------------------------------------------------------------
     @torch.no_grad()
@@ -174,11 +211,15 @@ class VLAPolicy(L.LightningModule):
         return out
 
     # -- policy directory ---------------------------------------------------------------------------
-    def save_policy_dir(self, path: str | Path) -> Path:
-        """Write the policy directory atomically (temp sibling, fsync, manifest, rename)."""
+    def save_policy_dir(self, path: str | Path, state: dict[str, Tensor] | None = None) -> Path:
+        """Write the policy directory atomically (temp sibling, fsync, manifest, rename).
+
+        ``state``: the full weights when this module's own ``state_dict`` would be a shard (FSDP
+        gathers them on every rank first; see ``plug_vla.train.full_state_for_policy``)."""
         if self.meta is None:
             raise ValueError("policy has no PolicyMeta (build it with plug_vla.build.build_policy)")
-        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        state = state if state is not None else self.state_dict()
+        state = {k: v.detach().cpu().contiguous() for k, v in state.items()}
         bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
         if bad:
             raise FloatingPointError(f"refusing to save a policy with non-finite weights: {bad[:5]}")

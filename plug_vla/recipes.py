@@ -99,16 +99,15 @@ def compose_recipe(name: str, overrides: list[str] | None = None) -> DictConfig:
         if not eq:
             raise ConfigError(f"override {ov!r}: expected key=value")
         bare = key.lstrip("+~")
-        if bare in SELECTORS:
+        if bare in SELECTORS and val not in _group_options(bare, roots):  # a group YAML wins (embodied_r15)
             reg = REGISTRIES[SELECTORS[bare]]
             if val not in reg:
                 raise ConfigError(
                     f"{bare}={val}: unknown {bare} {val!r}.{did_you_mean(val, reg.names())} "
                     f"Available: {', '.join(reg.names())}"
                 )
-            if val not in _group_options(bare, roots):
-                fallback[bare] = val
-                continue
+            fallback[bare] = val
+            continue
         hydra_ov.append(ov)
     for ov in list(hydra_ov):  # keys under a fallback component are applied after composition
         key = ov.partition("=")[0].lstrip("+")
@@ -119,7 +118,7 @@ def compose_recipe(name: str, overrides: list[str] | None = None) -> DictConfig:
     extra = [f"hydra.searchpath=[{search}]"] if search else []
     GlobalHydra.instance().clear()
     rel = str(info.path.relative_to(info.root).with_suffix(""))
-    selectors = [ov for ov in hydra_ov if ov.partition("=")[0].lstrip("+~") in SELECTORS]
+    selectors = [ov for ov in hydra_ov if ov.partition("=")[0].lstrip("+~") in GROUPS]  # trainer=cpu_ddp too
     try:
         with initialize_config_dir(config_dir=str(info.root), version_base=None):
             # Pass 1 fixes the component choices; keys that the composed recipe lacks are then

@@ -13,12 +13,13 @@ import logging
 import os
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 from plug_vla.config import ConfigError, bind
 from plug_vla.data.datamodule import DataConfig
+from plug_vla.strategies import check_wrapped, make_strategy
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +43,10 @@ class TrainerConfig:
     enable_progress_bar: bool = True
     deterministic: bool = False
     checkpoint_every_n_steps: int = 0  # 0 = only at the end
-    keep_checkpoints: int = 2
+    keep_checkpoints: int = 2  # newest complete checkpoints kept (-1: all)
+    # <run>/steps.jsonl, one line per batch: "metrics" (step, loss, lr), "batches" (+ episode and frame
+    # ids of every sample: what exact-resume tests compare), "off"
+    step_log: Literal["off", "metrics", "batches"] = "metrics"
     logger: Literal["csv", "wandb", "csv+wandb"] = "csv"
     wandb_mode: Literal["offline", "online", "disabled"] = "offline"
     wandb_project: str = "plug_vla"
@@ -62,7 +66,7 @@ class RunConfig:
     dir: str | None = None
     root: str = "runs"
     seed: int = 0
-    resume: str | None = None  # a checkpoint path, or "auto" (the run dir's last checkpoint)
+    resume: str | None = None  # a checkpoint directory, or "auto" (the one checkpoints/latest names)
     threads: int | None = None
 
 
@@ -79,10 +83,51 @@ class Prepared:
     run: RunConfig
     datamodule: Any
     policy: Any
+    strategy: Any = "auto"
 
 
-KNOWN_KEYS = ("backbone", "head", "embodiment", "optim", "data", "trainer", "eval", "run", "sim", "horizon",
-              "recipe_name", "notes", "source", "tokenizer")
+SECTIONS: dict[str, type] = {"data": DataConfig, "trainer": TrainerConfig, "eval": EvalConfig, "run": RunConfig}
+WEIGHT_KEYS = ("pretrained", "tokenizer")  # component keys that name a local model folder
+
+
+def _fetch_hint(fetch: str | None, path: Path, default: str) -> str:
+    return f"Fetch it: {fetch.replace('{path}', str(path))}" if fetch else default
+
+
+def missing_inputs(cfg: dict[str, Any], data: DataConfig) -> list[str]:
+    """Every dataset, VLM file and pretrained folder the recipe names that is not on disk, each with
+    what to fetch and where to put it (the recipe's ``fetch`` hints)."""
+    out = []
+    for kind in ("backbone", "head"):
+        node = cfg.get(kind) or {}
+        for key in WEIGHT_KEYS:
+            if not node.get(key):
+                continue
+            path = Path(str(node[key]))
+            if not (path / "config.json").is_file() and not (key == "tokenizer" and path.is_dir()):
+                hint = _fetch_hint(node.get("fetch") if key == "pretrained" else None, path,
+                                   f"download the model into that folder, or point {kind}.{key} at a local copy")
+                out.append(f"{kind}.{key}: no Hugging Face model folder at {path} (config.json missing). {hint}")
+    for i, spec in enumerate(data.datasets):
+        root = Path(spec.root)
+        if not (root / "meta" / "info.json").exists():
+            hint = _fetch_hint(spec.fetch, root, "Record one with `plug-vla demo` / plug_vla.data.record, "
+                               "or convert/download it there.")
+            out.append(f"data.datasets[{i}] ({spec.repo_id}): no LeRobot dataset at {root} (meta/info.json "
+                       f"missing). {hint}")
+    if data.vlm is not None and data.vlm.path is not None and not Path(data.vlm.path).is_file():
+        path = Path(data.vlm.path)
+        out.append(f"data.vlm.path: no VLM co-training file at {path}. "
+                   + _fetch_hint(data.vlm.fetch, path, "Write one (JSONL or LLaVA JSON, see VLMCotrainConfig)."))
+    return out
+
+
+def check_inputs(cfg: dict[str, Any], data: DataConfig) -> None:
+    missing = missing_inputs(cfg, data)
+    if len(missing) == 1:
+        raise FileNotFoundError(missing[0])
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} inputs of the recipe are missing:\n  " + "\n  ".join(missing))
 
 
 def preflight(data: DataConfig, embodiment: Any) -> None:
@@ -93,11 +138,6 @@ def preflight(data: DataConfig, embodiment: Any) -> None:
 
     for spec in data.datasets:
         root = Path(spec.root)
-        if not (root / "meta" / "info.json").exists():
-            raise FileNotFoundError(
-                f"data.datasets: no LeRobot dataset at {root} (meta/info.json missing). Record one with "
-                "`plug-vla demo` / plug_vla.data.record, or convert/download it there."
-            )
         meta = LeRobotDatasetMetadata(spec.repo_id, root=str(root))
         feats = meta.features
         for cam in embodiment.cameras():
@@ -138,6 +178,7 @@ def prepare(cfg: dict[str, Any]) -> Prepared:
     """Everything that can fail on user input, with no files written."""
     from plug_vla.build import build_policy, select
     from plug_vla.data.datamodule import VLADataModule
+    from plug_vla.data.validate import check_datasets
     from plug_vla.registry import REGISTRIES, did_you_mean
 
     for k in cfg:
@@ -147,21 +188,37 @@ def prepare(cfg: dict[str, Any]) -> Prepared:
     trainer = _section(cfg, "trainer", TrainerConfig)
     ev = _section(cfg, "eval", EvalConfig)
     run = _section(cfg, "run", RunConfig)
+    import lightning as L
+
+    L.seed_everything(run.seed, workers=True, verbose=False)  # weight init below draws from it
     if not data.datasets:
         raise ConfigError("data.datasets: no dataset given (data.datasets=[{root: ..., repo_id: ...}])")
     # components first: unknown names and keys fail before any dataset is opened
     sel = {kind: select(kind, REGISTRIES[kind + "s"], cfg.get(kind)) for kind in ("embodiment", "backbone", "head")}
+    strategy = make_strategy(trainer.strategy)
+    kind = trainer.strategy.get("name") if isinstance(trainer.strategy, dict) else str(trainer.strategy)
+    if trainer.accelerator == "cpu" and str(kind).startswith(("fsdp", "deepspeed")):
+        raise ConfigError(f"trainer.strategy: Lightning runs {kind} on GPUs only (trainer.accelerator is cpu); "
+                          "use trainer=cpu_ddp for several CPU processes")
+    if data.vlm is not None and data.vlm.path is not None and not sel["backbone"].cls.has_language_model:
+        raise ConfigError(f"data.vlm: backbone {sel['backbone'].name!r} has no language model to co-train "
+                          "on image+text data")
+    check_inputs(cfg, data)  # every missing dataset / weights folder at once, with what to fetch
     embodiment = sel["embodiment"].cls(sel["embodiment"].config)
     horizon = int(getattr(sel["head"].config, "horizon", cfg.get("horizon", 1)))
     if data.horizon is None:
         data.horizon = horizon
     elif data.horizon != horizon:
         raise ConfigError(f"data.horizon {data.horizon} != head.horizon {horizon}")
-    preflight(data, embodiment)
+    if data.validate:
+        check_datasets(data, embodiment)  # every problem with its key and episodes, or no training
+    else:
+        preflight(data, embodiment)
     dm = VLADataModule(data, embodiment)
     dm.setup()  # opens datasets, computes model-space stats (train split only) into the embodiment
     policy = build_policy(cfg, stats=embodiment.stats)
-    return Prepared(cfg, data, trainer, ev, run, dm, policy)
+    check_wrapped(trainer.strategy, policy)
+    return Prepared(cfg, data, trainer, ev, run, dm, policy, strategy)
 
 
 def normalized_action_chunks(embodiment: Any, dm: Any, max_chunks: int = 50_000) -> Any:
@@ -187,11 +244,42 @@ def normalized_action_chunks(embodiment: Any, dm: Any, max_chunks: int = 50_000)
     return chunks
 
 
-def make_run_dir(cfg: dict[str, Any], run: RunConfig) -> Path:
+RUN_DIR_ENV = "PLUG_VLA_RUN_DIR"  # set by rank 0 for the processes Lightning launches (DDP/FSDP)
+
+
+def not_rank_zero() -> bool:
+    """Whether this process is a rank > 0 of a distributed run, from the launchers' environment
+    (Lightning's own launcher sets LOCAL_RANK / NODE_RANK for the processes it starts; torchrun RANK)."""
+    return any(int(os.environ.get(k, "0") or 0) > 0 for k in ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK"))
+
+
+def make_run_dir(cfg: dict[str, Any], run: RunConfig, child: bool = False) -> Path:
     if run.dir:
         return Path(run.dir)
+    if child and os.environ.get(RUN_DIR_ENV):
+        return Path(os.environ[RUN_DIR_ENV])
+    if child or int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise ConfigError("run.dir: processes started by an external launcher (torchrun, SLURM) must share one "
+                          "run directory; set run.dir")
     name = str(cfg.get("recipe_name", "recipe")).replace("/", "-")
     return Path(run.root) / name / time.strftime("%Y%m%d-%H%M%S")
+
+
+def full_state_for_policy(trainer: Any) -> dict[str, Any] | None:
+    """Under FSDP each rank holds a shard: gather the full weights (a collective every rank must
+    enter; rank 0 receives them, on the CPU) for the policy directory. None for other strategies."""
+    from lightning.pytorch.strategies import FSDPStrategy
+
+    if not isinstance(trainer.strategy, FSDPStrategy) or trainer.world_size < 2:
+        return None
+    from torch.distributed.fsdp import FullStateDictConfig, StateDictType
+    from torch.distributed.fsdp import FullyShardedDataParallel as FSDP
+
+    model = trainer.strategy.model
+    with FSDP.state_dict_type(model, StateDictType.FULL_STATE_DICT, FullStateDictConfig(offload_to_cpu=True,
+                                                                                        rank0_only=True)):
+        state = model.state_dict()
+    return state if trainer.is_global_zero else None
 
 
 class _DropAdverts(logging.Filter):
@@ -207,26 +295,34 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
         logging.getLogger(name).addFilter(_DropAdverts())
     import lightning as L
     import torch
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.callbacks import LearningRateMonitor
     from lightning.pytorch.loggers import CSVLogger
 
-    from plug_vla.callbacks import SimEvalCallback
+    from plug_vla.callbacks import SimEvalCallback, StepLog
+    from plug_vla.checkpoint import AtomicCheckpoint, DirCheckpointIO, find_resume
 
     p = prepare(cfg)
     if p.run.threads:
         torch.set_num_threads(p.run.threads)
     L.seed_everything(p.run.seed, workers=True, verbose=False)
-    run_dir = make_run_dir(cfg, p.run)
-    fresh = not run_dir.exists()
+    # A process Lightning launched for rank > 0 re-runs this command: it finds the run directory in
+    # the environment and leaves writing the run's files to rank 0.
+    child = not_rank_zero()
+    run_dir = make_run_dir(cfg, p.run, child)
+    fresh = not run_dir.exists() and not child
     run_dir.mkdir(parents=True, exist_ok=True)
+    set_env = not child
+    if set_env:
+        os.environ[RUN_DIR_ENV] = str(run_dir)
     try:
-        (run_dir / "config.json").write_text(json.dumps(cfg, indent=1, default=str))
-        try:
-            from omegaconf import OmegaConf
+        if not child:
+            (run_dir / "config.json").write_text(json.dumps(cfg, indent=1, default=str))
+            try:
+                from omegaconf import OmegaConf
 
-            (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
-        except Exception:  # pragma: no cover - yaml is a convenience copy
-            pass
+                (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
+            except Exception:  # pragma: no cover - yaml is a convenience copy
+                pass
         if p.policy.head.needs_fit:
             p.policy.head.fit(normalized_action_chunks(p.policy.embodiment, p.datamodule))
         if hasattr(p.policy.backbone, "fit_text"):
@@ -242,32 +338,26 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
             loggers.append(WandbLogger(project=t.wandb_project, save_dir=str(run_dir), offline=t.wandb_mode == "offline"))
         ckpt_dir = run_dir / "checkpoints"
         callbacks: list[Any] = [
-            ModelCheckpoint(
-                dirpath=str(ckpt_dir),
-                filename="step{step:07d}",
-                auto_insert_metric_name=False,
-                every_n_train_steps=t.checkpoint_every_n_steps or None,
-                save_top_k=-1 if t.keep_checkpoints < 0 else t.keep_checkpoints,
-                monitor="step" if t.keep_checkpoints > 0 else None,
-                mode="max",
-                save_last=True,
-            ),
+            AtomicCheckpoint(ckpt_dir, every_n_steps=t.checkpoint_every_n_steps, keep=t.keep_checkpoints),
             LearningRateMonitor(logging_interval="step"),
         ]
+        if t.step_log != "off":
+            callbacks.append(StepLog(run_dir / "steps.jsonl", batches=t.step_log == "batches"))
+        sim_eval = None
         if p.eval.every_n_steps > 0:
             if not cfg.get("sim"):
                 raise ConfigError("eval.every_n_steps > 0 needs a sim: node (sim=<name>)")
-            callbacks.append(
-                SimEvalCallback(p.eval.every_n_steps, p.eval.episodes, cfg["sim"], seed_offset=p.eval.seed_offset,
-                                out_dir=run_dir / "eval", replan_every=p.eval.replan_every, video=p.eval.video)
-            )
+            sim_eval = SimEvalCallback(p.eval.every_n_steps, p.eval.episodes, cfg["sim"],
+                                       seed_offset=p.eval.seed_offset, out_dir=run_dir / "eval",
+                                       replan_every=p.eval.replan_every, video=p.eval.video)
+            callbacks.append(sim_eval)
         trainer = L.Trainer(
             default_root_dir=str(run_dir),
             max_steps=t.max_steps,
             max_epochs=t.max_epochs if t.max_epochs is not None else -1,
             accelerator=t.accelerator,
             devices=t.devices,
-            strategy=t.strategy,
+            strategy=p.strategy,
             num_nodes=t.num_nodes,
             precision=t.precision,
             accumulate_grad_batches=t.accumulate_grad_batches,
@@ -281,24 +371,34 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
             deterministic=t.deterministic,
             logger=loggers,
             callbacks=callbacks,
+            plugins=[DirCheckpointIO()] if DirCheckpointIO.fits(p.strategy) else [],
             num_sanity_val_steps=0,
         )
         ckpt_path = None
         if p.run.resume == "auto":
-            last = ckpt_dir / "last.ckpt"
-            ckpt_path = str(last) if last.exists() else None
+            point = find_resume(ckpt_dir, clean=trainer.is_global_zero)
+            point.report()
+            ckpt_path = str(point.path) if point.path else None
         elif p.run.resume:
             ckpt_path = p.run.resume
         trainer.fit(p.policy, datamodule=p.datamodule, ckpt_path=ckpt_path)
         policy_dir = None
+        full = full_state_for_policy(trainer)  # every rank takes part under FSDP
         if trainer.is_global_zero:
-            policy_dir = p.policy.save_policy_dir(run_dir / "policy")
+            policy_dir = p.policy.save_policy_dir(run_dir / "policy", state=full)
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if hasattr(v, "item")}
+        rank = trainer.global_rank
         result = {"run_dir": str(run_dir), "policy_dir": str(policy_dir) if policy_dir else None,
-                  "metrics": metrics, "steps": trainer.global_step}
-        (run_dir / "result.json").write_text(json.dumps(result, indent=1))
+                  "metrics": metrics, "steps": trainer.global_step, "rank": rank, "world_size": trainer.world_size}
+        if sim_eval is not None:  # rank 0 evaluates; the others record their waits at the barrier
+            result["sim_eval"] = {"rows": sim_eval.history, "waits": sim_eval.waits}
+        name = "result.json" if rank == 0 else f"result.rank{rank}.json"
+        (run_dir / name).write_text(json.dumps(result, indent=1))
         return result
     except BaseException:
         if fresh and not (run_dir / "checkpoints").exists():
             shutil.rmtree(run_dir, ignore_errors=True)  # nothing worth keeping was written
         raise
+    finally:
+        if set_env:
+            os.environ.pop(RUN_DIR_ENV, None)

@@ -130,3 +130,21 @@ def tiny_policy_dir(tmp_path_factory: pytest.TempPathFactory, tiny_demo_dataset:
                 f"++run.dir='{run}'", "trainer.max_steps=2", "backbone.preset=tiny", "trainer.enable_progress_bar=false")
     assert r.returncode == 0, r.stderr[-4000:]
     return run / "policy"
+
+
+@pytest.fixture(scope="session")
+def libero_expert_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One scripted-expert episode of LIBERO-Goal "put the bowl on the plate" (task 8) with 32 px
+    cameras, in libero_franka's schema, written by lerobot's writer (about 90 frames)."""
+    pytest.importorskip("libero", reason="libero not installed (.[sims])")
+    from functools import partial
+
+    from plug_vla.data.record import record_dataset
+    from plug_vla.sims.libero import LiberoConfig, LiberoEnv
+
+    root = _cache_dir(tmp_path_factory, "libero_expert_dataset")
+    if not (root / "meta" / "info.json").exists():
+        env = partial(LiberoEnv, LiberoConfig(suite="libero_goal", task_ids=[8], image_size=32))
+        record_dataset(env, root=root, repo_id="local/libero_goal_expert", episodes=1, seeds=range(0, 5), tasks=[8],
+                       progress=False, overwrite=True)
+    return root

@@ -101,7 +101,7 @@ def test_train_writes_run_dir(tiny_demo_dataset: Path, tmp_path: Path) -> None:
     result = json.loads(r.stdout[r.stdout.index("{"):])
     run = Path(result["run_dir"])
     assert run.parent.parent == runs
-    for rel in ("config.yaml", "config.json", "logs/metrics.csv", "checkpoints/last.ckpt", "policy/manifest.json",
+    for rel in ("config.yaml", "config.json", "logs/metrics.csv", "checkpoints/latest", "policy/manifest.json",
                 "policy/model.safetensors", "policy/stats.json", "policy/assets/backbone"):
         assert (run / rel).exists(), rel
     assert result["steps"] == 2

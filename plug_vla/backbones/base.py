@@ -95,6 +95,16 @@ class Backbone(nn.Module):
             out[name] = x
         return out
 
+    def vlm_loss(self, images: Tensor, prompts: list[str], answers: list[str]) -> Tensor:
+        """Next-token cross-entropy on ``answers`` given one image and a prompt each (VLM co-training,
+        ``data.vlm``). Only backbones with a causal language model implement it."""
+        from plug_vla.config import ConfigError
+
+        raise ConfigError(
+            f"backbone {type(self).__name__} has no causal language model to co-train on image+text data "
+            "(data.vlm); drop data.vlm.path or pick a VLM backbone"
+        )
+
     # -- assets saved inside a policy directory ------------------------------------------------
     def save_assets(self, path: Path) -> None:
         """Write what is needed to rebuild this backbone without its pretrained folder."""

@@ -68,7 +68,9 @@ class VLMConfig:
     dtype: Literal["float32", "bfloat16"] = "float32"
     allow_missing_cameras: bool = False  # mask any camera's tokens when missing, not only optional ones
     image_size: int | tuple[int, int] | None = None  # per-camera (H, W) the vision tower sees
-    resize: Literal["resize", "pad"] | None = None  # None: the backbone's default
+    # None: the backbone's default; "pad_left_top": lerobot SmolVLA's resize_with_pad (truncated size,
+    # bilinear without antialiasing, black bars on the left and top)
+    resize: Literal["resize", "pad", "pad_left_top"] | None = None
     prompt: str | None = None  # "{images}...{instruction}" format string instead of the chat template
     lm_reserved_tail: int | None = None  # Features.lm.reserved_tail override (FAST vocabulary mapping)
 
@@ -189,6 +191,12 @@ def resize_images(images: Tensor, size: tuple[int, int], mode: str, interpolatio
     x = images.float().div_(255.0)
     if tuple(x.shape[-2:]) == tuple(size):
         return x
+    if mode == "pad_left_top":  # lerobot.policies.common.vla_utils.resize_with_pad (SmolVLA)
+        h, w = x.shape[-2:]
+        ratio = max(w / size[1], h / size[0])
+        nh, nw = int(h / ratio), int(w / ratio)
+        x = F.interpolate(x, size=(nh, nw), mode="bilinear", align_corners=False)
+        return F.pad(x, (max(0, size[1] - nw), 0, max(0, size[0] - nh), 0), value=0.0)
     kw: dict[str, Any] = {"mode": interpolation, "antialias": True}
     if interpolation != "nearest":
         kw["align_corners"] = False
@@ -294,6 +302,21 @@ class HFVLMBackbone(Backbone):
             self.vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
         if config.freeze:
             self._freeze_checked(config.freeze)
+        # tied weights (e.g. Qwen2.5-VL-3B's lm_head = embed_tokens): one tensor in the state dict,
+        # as save_pretrained writes it; safetensors refuses two names for one storage
+        self.register_state_dict_post_hook(_drop_tied)
+        self.register_load_state_dict_pre_hook(_fill_tied)
+
+    def tied_aliases(self) -> dict[str, str]:
+        """Parameter name -> the first name of the same tensor, for every second name of a tied weight."""
+        first: dict[int, str] = {}
+        out: dict[str, str] = {}
+        for name, p in self.named_parameters(remove_duplicate=False):
+            if id(p) in first:
+                out[name] = first[id(p)]
+            else:
+                first[id(p)] = name
+        return out
 
     # -- building -------------------------------------------------------------------------------
     @classmethod
@@ -510,9 +533,9 @@ class HFVLMBackbone(Backbone):
         return self.lm_head.weight.dtype
 
     # -- text -----------------------------------------------------------------------------------
-    def render_prompt(self, instruction: str, *, expand: bool = True) -> str:
-        """The prefix text for one instruction, one image block per schema camera."""
-        n = len(self.schema.cameras)
+    def render_prompt(self, instruction: str, *, expand: bool = True, n_images: int | None = None) -> str:
+        """The prefix text for one instruction, one image block per schema camera (or ``n_images``)."""
+        n = len(self.schema.cameras) if n_images is None else n_images
         if self.config.prompt is not None:
             text = self.config.prompt.format(images=self.image_placeholder * n, instruction=instruction)
         elif self.chat_template is not None:
@@ -677,6 +700,50 @@ class HFVLMBackbone(Backbone):
             cache=cache,
         )
 
+    # -- VLM co-training -----------------------------------------------------------------------
+    @property
+    def causal_prefix(self) -> bool:
+        """Whether ``forward_prefix`` attends causally (a next-token loss must not see the answer)."""
+        return True
+
+    def vlm_loss(self, images: Tensor, prompts: list[str], answers: list[str]) -> Tensor:
+        """Next-token cross-entropy on each answer after ``render_prompt(prompt)`` with one image.
+
+        StarVLA's VLM co-training (``vlm_data``, ``loss_scale.vlm``): the same vision tower, LLM and
+        LM head as the action prefix, on image+text pairs; the answer ends with the tokenizer's end
+        token, and only answer tokens count.
+        """
+        if not self.causal_prefix:
+            raise ConfigError(
+                f"{type(self).__name__}: VLM co-training needs a causal prefix; this configuration "
+                "attends bidirectionally, so the loss would see the answer"
+            )
+        if not len(prompts) == len(answers) == images.shape[0]:
+            raise ContractError(f"VLM batch: {images.shape[0]} images, {len(prompts)} prompts, {len(answers)} answers")
+        dev = self.device
+        mean, std = self.mean_std
+        x = resize_images(images.to(dev), self.image_size, self.resize_mode, self.interpolation)
+        x = (x - torch.tensor(mean, device=dev).view(1, 3, 1, 1)) / torch.tensor(std, device=dev).view(1, 3, 1, 1)
+        pixels = x[:, None].to(self.vision_dtype)  # (B, 1 image, 3, H, W)
+        end = self.tokenizer.eos_token or ""
+        rows, labels = [], []
+        for prompt, answer in zip(prompts, answers, strict=True):
+            pre = list(self.tokenizer(self.render_prompt(prompt, n_images=1),
+                                      add_special_tokens=self.add_special_tokens)["input_ids"])
+            ans = list(self.tokenizer(answer + end, add_special_tokens=False)["input_ids"])
+            if self.image_token_id in ans:
+                raise ContractError(f"VLM answer {answer[:40]!r} contains the image token")
+            rows.append(pre + ans)
+            labels.append([False] * len(pre) + [True] * len(ans))
+        n = max(len(r) for r in rows)
+        ids = torch.tensor([r + [self.pad_id] * (n - len(r)) for r in rows], dtype=torch.long, device=dev)
+        valid = torch.tensor([[True] * len(r) + [False] * (n - len(r)) for r in rows], device=dev)
+        is_label = torch.tensor([lab + [False] * (n - len(lab)) for lab in labels], device=dev)
+        out = self.forward_prefix(ids, valid, self.position_ids(ids, valid, valid), pixels, False)
+        logits = self.lm_head(out.last_hidden_state[:, :-1]).float()
+        target = ids[:, 1:].masked_fill(~is_label[:, 1:], -100)
+        return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), ignore_index=-100)
+
     # -- assets ---------------------------------------------------------------------------------
     def save_assets(self, path: Path) -> None:
         """HF config (with the kept layer count), tokenizer with its chat template, processor files."""
@@ -689,6 +756,17 @@ class HFVLMBackbone(Backbone):
         for name, content in self.processor_files.items():
             if content:
                 (path / name).write_text(json.dumps(content, indent=2))
+
+
+def _drop_tied(module: HFVLMBackbone, state: dict[str, Any], prefix: str, _meta: Any) -> None:
+    for alias in module.tied_aliases():
+        state.pop(prefix + alias, None)
+
+
+def _fill_tied(module: HFVLMBackbone, state: dict[str, Any], prefix: str, *_: Any) -> None:
+    for alias, name in module.tied_aliases().items():
+        if prefix + alias not in state and prefix + name in state:
+            state[prefix + alias] = state[prefix + name]
 
 
 def preset_param_counts_for(cls: type[HFVLMBackbone]) -> dict[str, tuple[int, int, str]]:

@@ -161,6 +161,10 @@ class PaliGemmaBackbone(HFVLMBackbone):
             return self.config.prompt.format(images=images, instruction=instruction)
         return f"{images}{self.tokenizer.bos_token}{instruction}\n"
 
+    @property
+    def causal_prefix(self) -> bool:
+        return False  # PaliGemma's prefix is bidirectional (token_type_ids 0)
+
     def forward_prefix(
         self,
         ids: Tensor,

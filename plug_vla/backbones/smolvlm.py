@@ -221,7 +221,9 @@ class SmolVLMBackbone(HFVLMBackbone):
         )
 
     def _special_token_ids(self) -> dict[str, int]:
-        return {"<image>": self.image_token_id}
+        # "smolvla" never tokenizes an image token: image slots are placeholders the features replace
+        # (lerobot's SmolVLA tokenizes the instruction alone), so any tokenizer of the model will do
+        return {} if self.smolvla else {"<image>": self.image_token_id}
 
     @classmethod
     def make_standin_tokenizer(cls, hf_cfg: Any) -> Any:
@@ -244,9 +246,9 @@ class SmolVLMBackbone(HFVLMBackbone):
         )
 
     # -- text ---------------------------------------------------------------------------------
-    def render_prompt(self, instruction: str, *, expand: bool = True) -> str:
+    def render_prompt(self, instruction: str, *, expand: bool = True, n_images: int | None = None) -> str:
         if not self.smolvla:
-            return super().render_prompt(instruction, expand=expand)
+            return super().render_prompt(instruction, expand=expand, n_images=n_images)
         images = (self.image_block() if expand else self.image_placeholder) * len(self.schema.cameras)
         return images + self._smolvla_text(instruction)
 
@@ -270,6 +272,10 @@ class SmolVLMBackbone(HFVLMBackbone):
                 self._ids_cache.clear()
             self._ids_cache[instruction] = ids
         return ids
+
+    @property
+    def causal_prefix(self) -> bool:
+        return not self.smolvla  # the "smolvla" prefix is bidirectional
 
     def position_ids(self, ids: Tensor, valid: Tensor, mask: Tensor) -> Tensor:
         if not self.smolvla:

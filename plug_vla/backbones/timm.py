@@ -178,6 +178,21 @@ def random_shift(x: Tensor, pad: int) -> Tensor:
     return padded[bidx, cidx, rows, cols]
 
 
+def sincos_2d(gh: int, gw: int, dim: int) -> Tensor:
+    """Fixed 2D sine-cosine position codes (1, gh*gw, dim), as MAE initialises its grid."""
+    quarter = max(dim // 4, 1)
+    omega = 1.0 / (10000.0 ** (torch.arange(quarter, dtype=torch.float32) / quarter))
+    yy, xx = torch.meshgrid(torch.arange(gh, dtype=torch.float32), torch.arange(gw, dtype=torch.float32), indexing="ij")
+    parts = []
+    for pos in (yy.reshape(-1), xx.reshape(-1)):
+        ang = pos[:, None] * omega[None]
+        parts += [ang.sin(), ang.cos()]
+    emb = torch.cat(parts, dim=1)
+    if emb.shape[1] < dim:
+        emb = F.pad(emb, (0, dim - emb.shape[1]))
+    return emb[:, :dim].unsqueeze(0)
+
+
 class FiLM(nn.Module):
     """Instruction -> per-channel (1 + gamma, beta) for one vision stage, applied by a forward hook.
 
@@ -247,7 +262,7 @@ class TimmBackbone(Backbone):
 
         d = config.feature_dim
         self.image_proj = nn.Linear(c_last, d)
-        self.pos_embed = nn.Parameter(torch.randn(1, gh * gw, d) * 0.02)
+        self.pos_embed = nn.Parameter(sincos_2d(gh, gw, d) * 0.1)  # learnable, starts as a fixed grid code
         self.camera_embed = nn.Parameter(torch.randn(len(self.cameras), 1, d) * 0.02)
 
         # -- text -----------------------------------------------------------------------------
@@ -322,12 +337,16 @@ class TimmBackbone(Backbone):
     def preprocessing(self) -> Preprocessing:
         s = int(self.config.image_size)
         return Preprocessing(
-            image_size=(s, s), mean=self._mean, std=self._std, image_tokens=self.grid[0] * self.grid[1]
+            image_size=(s, s), mean=self._mean, std=self._std, image_tokens=self.tokens_per_camera
         )
 
     @property
+    def tokens_per_camera(self) -> int:
+        return self.grid[0] * self.grid[1]
+
+    @property
     def num_tokens(self) -> int:
-        return len(self.cameras) * self.grid[0] * self.grid[1] + self.max_text_len
+        return len(self.cameras) * self.tokens_per_camera + self.max_text_len
 
     # -- text ---------------------------------------------------------------------------------
     def fit_text(self, instructions: Sequence[str]) -> int:
@@ -398,7 +417,7 @@ class TimmBackbone(Backbone):
 
         images = self.preprocess_images(obs)
         present = [c for c in self.cameras if c in images]
-        n_img = self.grid[0] * self.grid[1]
+        n_img = self.tokens_per_camera
         per_cam: dict[str, Tensor] = {}
         if present:
             x = torch.cat([images[c] for c in present]).to(dtype)  # cameras stacked on the batch axis
@@ -414,7 +433,7 @@ class TimmBackbone(Backbone):
                     film.scale_shift = None
             if self._channels_last:
                 fmap = fmap.permute(0, 3, 1, 2)
-            tok = self.image_proj(fmap.flatten(2).transpose(1, 2)) + self.pos_embed  # (P*B, n_img, C)
+            tok = self.image_proj(fmap.flatten(2).transpose(1, 2)) + self.pos_embed  # (P*B, grid, C)
             per_cam = dict(zip(present, tok.view(len(present), b, n_img, -1).unbind(0), strict=True))
         cam_tokens, cam_masks = [], []
         for i, c in enumerate(self.cameras):

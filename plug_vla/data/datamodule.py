@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -26,7 +26,7 @@ from typing import Any, Literal
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler, WeightedRandomSampler
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler, Sampler
 
 from plug_vla.contracts import ContractError
 from plug_vla.data.stats import episodes_of, model_space_stats, vector_columns
@@ -46,6 +46,7 @@ class DatasetSpec:
     weight: float = 1.0
     episodes: list[int] | None = None  # restrict to these episodes before the train/val split
     embodiment: str | None = None  # key into the embodiments mapping (multi-embodiment training)
+    fetch: str | None = None  # how to get the dataset when ``root`` is missing ({path}: the root); errors show it
 
 
 @dataclass
@@ -53,15 +54,20 @@ class VLMCotrainConfig:
     """Image+text pairs trained alongside the actions (VLM co-training, StarVLA's ``vlm_data``).
 
     ``path``: a JSONL file, one ``{"image": <path relative to the file>, "prompt": str, "answer": str}``
-    per line. Batches are ``{"image": uint8 (B, 3, H, W), "prompt": [str], "answer": [str],
-    "loss_scale": float}``; the policy adds ``loss_scale * vlm_loss`` to the action loss.
+    per line, or a LLaVA-format JSON list (``{"image": ..., "conversations": [{"from": "human",
+    "value": ...}, {"from": "gpt", "value": ...}, ...]}``, StarVLA's ``llava_json``), each human/gpt
+    turn pair one sample. ``None`` (a recipe's default) trains on actions only. Batches are
+    ``{"image": uint8 (B, 3, H, W), "prompt": [str], "answer": [str], "loss_scale": float}``; the
+    policy adds ``loss_scale * vlm_loss`` to the action loss.
     """
 
-    path: str
+    path: str | None = None
     batch_size: int = 4
     loss_scale: float = 0.1
     image_size: tuple[int, int] = (224, 224)  # (H, W) every image is resized to, so batches collate
     num_workers: int = 0
+    image_root: str | None = None  # images are relative to this folder (default: the file's folder)
+    fetch: str | None = None  # how to get ``path`` when it is missing ({path}); errors show it
 
 
 @dataclass
@@ -87,6 +93,9 @@ class DataConfig:
     compute_stats: bool = True  # model-space stats from the train split when the embodiment has none
     drop_last: bool = True
     vlm: VLMCotrainConfig | None = None
+    # training runs plug_vla.data.validate on every dataset first and refuses to start on a problem;
+    # false skips it (only the metadata preflight of keys and shapes remains)
+    validate: bool = True
 
 
 def _to_uint8(img: torch.Tensor) -> torch.Tensor:
@@ -207,7 +216,11 @@ class CachedFrames(Dataset):
 
 
 class HomogeneousBatchSampler(Sampler[list[int]]):
-    """Batches drawn from one dataset at a time (dataset chosen by weight): one key layout per batch."""
+    """Batches drawn from one dataset at a time (dataset chosen by weight): one key layout per batch.
+
+    Each iteration is one epoch; its batches are a function of (seed, epoch), and ``resume`` makes
+    the next iteration continue an epoch after its first ``skip`` batches (exact resume).
+    """
 
     def __init__(self, sizes: Sequence[int], weights: Sequence[float], batch_size: int, num_batches: int,
                  seed: int = 0, shuffle: bool = True) -> None:
@@ -217,9 +230,15 @@ class HomogeneousBatchSampler(Sampler[list[int]]):
         self.p = w / w.sum()
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)[:-1]]).astype(np.int64)
         self.seed, self.epoch = seed, 0
+        self.num_replicas = 1
+        self._iterated = False
+        self._resume: tuple[int, int] | None = None
 
     def __len__(self) -> int:
         return self.num_batches
+
+    def resume(self, epoch: int, consumed_samples: int) -> None:
+        self._resume = (int(epoch), int(consumed_samples) // self.batch_size)
 
     def __iter__(self) -> Iterator[list[int]]:
         if not self.shuffle:  # validation: every frame once, dataset by dataset
@@ -227,27 +246,150 @@ class HomogeneousBatchSampler(Sampler[list[int]]):
                 for a in range(0, n, self.batch_size):
                     yield [int(self.offsets[d] + j) for j in range(a, min(n, a + self.batch_size))]
             return
+        skip = 0
+        if self._resume is not None:
+            self.epoch, skip = self._resume
+            self._resume = None
+        elif self._iterated:
+            self.epoch += 1
+        self._iterated = True
         rng = np.random.default_rng(self.seed + self.epoch)
-        self.epoch += 1
-        for _ in range(self.num_batches):
+        for b in range(self.num_batches):  # skipped batches are drawn too: the sequence stays the same
             d = int(rng.choice(len(self.sizes), p=self.p))
             n = self.sizes[d]
             idx = rng.choice(n, size=self.batch_size, replace=n < self.batch_size)
-            yield [int(self.offsets[d] + j) for j in idx]
+            if b >= skip:
+                yield [int(self.offsets[d] + j) for j in idx]
+
+
+class ResumableSampler(DistributedSampler):
+    """Weighted sampling with replacement whose order is a function of (seed, epoch) only, and whose
+    position survives a checkpoint: an epoch resumed after k samples yields exactly what the
+    uninterrupted epoch yields after k.
+
+    The same distribution as ``WeightedRandomSampler`` (``torch.multinomial`` with replacement). It
+    shards the epoch over ranks itself (rank r takes every world_size-th sample), and being a
+    ``DistributedSampler`` Lightning leaves it alone instead of wrapping it.
+    """
+
+    def __init__(self, weights: torch.Tensor, num_samples: int, seed: int = 0, num_replicas: int = 1,
+                 rank: int = 0) -> None:
+        if not 0 <= rank < num_replicas:
+            raise ValueError(f"rank {rank} not in [0, {num_replicas})")
+        self.weights = torch.as_tensor(weights, dtype=torch.double)
+        self.total = int(num_samples)
+        self.seed, self.epoch = int(seed), 0
+        self.num_replicas, self.rank = int(num_replicas), int(rank)
+        self.num_samples = self.total // self.num_replicas  # per rank, a full epoch
+        self.total_size = self.num_samples * self.num_replicas
+        self.shuffle, self.drop_last = True, True
+        self._skip: tuple[int, int] = (-1, 0)
+
+    def __len__(self) -> int:
+        return self.num_samples
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def resume(self, epoch: int, consumed_samples: int) -> None:
+        """Continue ``epoch`` after its first ``consumed_samples`` samples (all ranks together)."""
+        self.epoch = int(epoch)
+        self._skip = (int(epoch), int(consumed_samples))
+
+    def order(self, epoch: int) -> torch.Tensor:
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + int(epoch))
+        return torch.multinomial(self.weights, self.total, replacement=True, generator=g)
+
+    def __iter__(self) -> Iterator[int]:
+        idx = self.order(self.epoch)
+        start = self._skip[1] if self._skip[0] == self.epoch else 0
+        n = max(0, self.total_size - start) // self.num_replicas
+        yield from idx[start + self.rank : start + n * self.num_replicas : self.num_replicas].tolist()
+
+
+class ResumableDataLoader(DataLoader):
+    """A DataLoader whose position is part of the checkpoint (Lightning's ``state_dict`` /
+    ``load_state_dict`` protocol for dataloaders).
+
+    ``position()`` returns the batches the training loop has consumed in the current epoch (not the
+    batches the workers have prefetched); the state keeps the epoch and that position in samples, so
+    a resume with another batch size or world size continues after the same samples and says what
+    changes. Worker base seeds come from the loader's own generator, reseeded per epoch, so creating
+    the iterator never draws from the global torch RNG (which the resumed run restores exactly).
+    """
+
+    def __init__(self, *args: Any, position: Callable[[], int] | None = None, seed: int = 0,
+                 **kwargs: Any) -> None:
+        kwargs.setdefault("generator", torch.Generator().manual_seed(seed))
+        super().__init__(*args, **kwargs)
+        self.position = position
+        self.seed = seed
+
+    @property
+    def resumable(self) -> Any:
+        bs = self.batch_sampler
+        return bs if isinstance(bs, HomogeneousBatchSampler) else self.sampler
+
+    def _batch(self) -> int:
+        return int(self.batch_size if self.batch_size is not None else self.batch_sampler.batch_size)
+
+    def __iter__(self) -> Any:
+        if self.generator is not None:
+            self.generator.manual_seed(self.seed * 1_000_003 + int(getattr(self.resumable, "epoch", 0)))
+        return super().__iter__()
+
+    def state_dict(self) -> dict[str, Any]:
+        s = self.resumable
+        batches = int(self.position()) if self.position is not None else 0
+        world = int(getattr(s, "num_replicas", 1))
+        return {"epoch": int(s.epoch), "batches": batches, "batch_size": self._batch(), "world_size": world,
+                "samples": batches * self._batch() * world, "seed": int(getattr(s, "seed", 0))}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        s = self.resumable
+        bs, world = self._batch(), int(getattr(s, "num_replicas", 1))
+        changes = []
+        if int(state.get("batch_size", bs)) != bs:
+            changes.append(f"batch size {state['batch_size']} -> {bs}")
+        if int(state.get("world_size", world)) != world:
+            changes.append(f"world size {state['world_size']} -> {world}")
+        if int(state.get("seed", getattr(s, "seed", 0))) != int(getattr(s, "seed", 0)):
+            changes.append(f"sampler seed {state['seed']} -> {getattr(s, 'seed', 0)}")
+        if changes:
+            per_step = bs * world
+            log.warning(
+                "resuming with %s since the checkpoint: the data position is kept in samples (%d samples "
+                "into epoch %d), so no sample of this epoch is repeated or skipped, but the remaining batches "
+                "are grouped differently and the run no longer matches an uninterrupted one batch for batch; "
+                "an optimizer step now sees %d samples instead of %d, and the LR schedule still counts "
+                "optimizer steps (%d batches per epoch instead of %d)",
+                ", ".join(changes), int(state["samples"]), int(state["epoch"]), per_step,
+                int(state["batch_size"]) * int(state["world_size"]), len(self),
+                (len(self) * per_step) // max(1, int(state["batch_size"]) * int(state["world_size"])),
+            )
+        s.resume(int(state["epoch"]), int(state["samples"]))
 
 
 class ImageTextDataset(Dataset):
     """VLM co-training pairs from a JSONL file; images decoded and resized in the worker (uint8)."""
 
     def __init__(self, cfg: VLMCotrainConfig) -> None:
+        if cfg.path is None:
+            raise ContractError("data.vlm.path: no VLM co-training file given")
         self.cfg = cfg
         path = Path(cfg.path)
-        self.base = path.parent
-        self.rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        self.base = Path(cfg.image_root) if cfg.image_root else path.parent
+        text = path.read_text()
+        if text.lstrip().startswith("["):
+            self.rows = llava_rows(json.loads(text), path)
+        else:
+            self.rows = [json.loads(line) for line in text.splitlines() if line.strip()]
         for i, r in enumerate(self.rows):
             missing = [k for k in ("image", "prompt", "answer") if k not in r]
             if missing:
                 raise ContractError(f"{path}:{i + 1}: VLM co-training row lacks {missing}")
+        if not self.rows:
+            raise ContractError(f"{path}: no VLM co-training samples")
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -260,6 +402,25 @@ class ImageTextDataset(Dataset):
         img = decode_image(str(self.base / r["image"]), mode=ImageReadMode.RGB)
         img = resize(img, list(self.cfg.image_size), antialias=True)
         return {"image": img, "prompt": str(r["prompt"]), "answer": str(r["answer"])}
+
+
+def llava_rows(items: Sequence[Mapping[str, Any]], path: Path) -> list[dict[str, str]]:
+    """LLaVA conversations -> one {image, prompt, answer} row per human/gpt turn pair (with an image)."""
+    rows = []
+    for i, item in enumerate(items):
+        image, turns = item.get("image"), item.get("conversations") or []
+        if not image:
+            continue  # text-only conversations carry no image for the vision tower
+        if isinstance(image, list):
+            if len(image) != 1:
+                continue  # multi-image samples: one image per sample here
+            image = image[0]
+        for a, b in zip(turns[::2], turns[1::2], strict=False):
+            if a.get("from") != "human" or b.get("from") != "gpt":
+                raise ContractError(f"{path}: item {i}: expected human/gpt turns, got {a.get('from')}/{b.get('from')}")
+            prompt = str(a.get("value", "")).replace("<image>", "").strip()
+            rows.append({"image": str(image), "prompt": prompt, "answer": str(b.get("value", ""))})
+    return rows
 
 
 def split_cotrain_batch(batch: Mapping[str, Any]) -> tuple[Mapping[str, Any], Mapping[str, Any] | None]:
@@ -387,6 +548,11 @@ class VLADataModule(L.LightningDataModule):
                 kw["multiprocessing_context"] = c.multiprocessing_context
         return kw
 
+    def _batches_this_epoch(self) -> int:
+        """Batches the training loop has consumed in the current epoch (what a resume skips)."""
+        t = self.trainer
+        return int(t.fit_loop.epoch_loop.batch_progress.current.processed) if t is not None else 0
+
     def vla_train_dataloader(self) -> DataLoader:
         self.setup()
         c = self.config
@@ -396,21 +562,23 @@ class VLADataModule(L.LightningDataModule):
         weights = [spec.weight if n else 0.0 for spec, n in zip(c.datasets, sizes, strict=True)]
         total = c.samples_per_epoch or sum(sizes)
         concat = ConcatDataset(self.train_sources)
-        gen = torch.Generator().manual_seed(c.split_seed)
+        t = self.trainer
+        world, rank = (int(t.world_size), int(t.global_rank)) if t is not None else (1, 0)
+        resume = {"position": self._batches_this_epoch, "seed": c.split_seed}
         if c.mix == "batch":
             nb = max(1, total // c.batch_size)
             bs = HomogeneousBatchSampler(sizes, weights, c.batch_size, nb, seed=c.split_seed)
-            return DataLoader(concat, batch_sampler=bs, **self._loader_kwargs(c.num_workers))
+            return ResumableDataLoader(concat, batch_sampler=bs, **resume, **self._loader_kwargs(c.num_workers))
         # per-frame weight w_d / n_d: dataset d gets share w_d of the samples whatever its size
         per = torch.cat([torch.full((n,), w / n if n else 0.0, dtype=torch.double)
                          for n, w in zip(sizes, weights, strict=True)])
-        sampler = WeightedRandomSampler(per, num_samples=total, replacement=True, generator=gen)
-        return DataLoader(concat, batch_size=c.batch_size, sampler=sampler, drop_last=c.drop_last,
-                          **self._loader_kwargs(c.num_workers))
+        sampler = ResumableSampler(per, num_samples=total, seed=c.split_seed, num_replicas=world, rank=rank)
+        return ResumableDataLoader(concat, batch_size=c.batch_size, sampler=sampler, drop_last=c.drop_last,
+                                   **resume, **self._loader_kwargs(c.num_workers))
 
     def train_dataloader(self) -> Any:
         loader = self.vla_train_dataloader()
-        if self.config.vlm is None:
+        if self.config.vlm is None or self.config.vlm.path is None:
             return loader
         from lightning.pytorch.utilities import CombinedLoader
 

@@ -39,7 +39,33 @@ class Problem:
 
     def __str__(self) -> str:
         eps = _eps(self.episodes)
-        return f"[{self.kind}] {self.key}: {self.message}" + (f" (episodes {eps})" if eps else "")
+        return f"[{self.kind}] {self.key!r}: {self.message}" + (f" (episodes {eps})" if eps else "")
+
+
+class DatasetError(ValueError):
+    """A dataset has problems that would make training fail or silently go wrong; lists them all."""
+
+    def __init__(self, problems: Mapping[str, list[Problem]]) -> None:
+        self.problems = dict(problems)
+        n = sum(len(v) for v in self.problems.values())
+        lines = [f"{n} dataset problem(s); training did not start (plug-vla data validate <root> lists them; "
+                 "data.validate=false skips this check):"]
+        for name, probs in self.problems.items():
+            lines += [f"  {name}: {p}" for p in probs]
+        super().__init__("\n".join(lines))
+
+
+def check_datasets(data: Any, embodiment: Embodiment) -> None:
+    """Training's preflight: ``validate`` every dataset of a DataConfig; raise DatasetError on any
+    problem. Model-space stats are left to the datamodule, which computes them anyway."""
+    found: dict[str, list[Problem]] = {}
+    for spec in data.datasets:
+        probs = validate(spec.root, spec.repo_id, embodiment=embodiment, tolerance_s=data.tolerance_s,
+                         model_stats=False)
+        if probs:
+            found[f"dataset {spec.repo_id} ({spec.root})"] = probs
+    if found:
+        raise DatasetError(found)
 
 
 def _eps(eps: Iterable[int], limit: int = 20) -> str:
@@ -167,7 +193,7 @@ def inspect(root: str | Path, repo_id: str | None = None) -> str:
 
 
 def validate(root: str | Path, repo_id: str | None = None, embodiment: Embodiment | str | None = None,
-             tolerance_s: float = 1e-4) -> list[Problem]:
+             tolerance_s: float = 1e-4, model_stats: bool = True) -> list[Problem]:
     """Every problem found, each naming its key and episodes; an empty list means ready to train.
 
     embodiment: check its declared cameras and vector slices against the dataset, restrict the
@@ -190,7 +216,7 @@ def validate(root: str | Path, repo_id: str | None = None, embodiment: Embodimen
     probs += _check_tasks(f)
     probs += _check_videos(f)
     blocking = ("missing_camera", "missing_key", "shape", "nan")
-    if emb is not None and not any(p.kind in blocking for p in probs):
+    if model_stats and emb is not None and not any(p.kind in blocking for p in probs):
         probs += _check_model_stats(root, repo_id, emb)
     return probs
 
@@ -200,15 +226,16 @@ def _check_declared(emb: Embodiment, feats: Mapping[str, Any], every: tuple[int,
     derived = set(emb.derived_keys())
     for c in emb.cameras():
         if c.key not in feats:
-            if not c.optional:
+            if not c.optional and not getattr(emb.config, "allow_missing_cameras", False):
                 have = [k for k, ft in feats.items() if ft.get("dtype") in ("video", "image")]
                 out.append(Problem("missing_camera", c.key, every,
                                    f"{emb.name} camera {c.name!r} is not in the dataset (cameras: {have})"))
             continue
-        h, w, ch = (list(feats[c.key].get("shape", [])) + [0, 0, 0])[:3]
-        if (ch, h, w) != tuple(c.shape):
+        stored = tuple(int(x) for x in feats[c.key].get("shape", []))
+        hwc = (c.shape[1], c.shape[2], c.shape[0])
+        if stored not in (hwc, tuple(c.shape)):
             out.append(Problem("shape", c.key, every,
-                               f"stored (C,H,W)=({ch}, {h}, {w}), {emb.name} declares {tuple(c.shape)} "
+                               f"stored {stored} (H, W, C), {emb.name} camera {c.name!r} declares {hwc} "
                                "(set image_shapes in the embodiment config)"))
     for group, keys in (("state", emb.state_keys()), ("action", emb.action_keys())):
         for vk in keys:

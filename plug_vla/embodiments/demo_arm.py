@@ -30,6 +30,11 @@ class DemoArmConfig(EmbodimentConfig):
     state_norm: NormMode = "mean_std"
     # min_max puts the EEF targets in [-1, 1] (what flow / diffusion heads expect)
     action_norm: NormMode = "min_max"
+    # xyz targets as offsets from the gripper position at the chunk's first frame, one set of stats
+    # per chunk step (pi0-style chunk-relative actions). Absolute targets are ~95% "copy the state":
+    # the L1 loss was low (0.03) while held-out success stayed at 14-20%, the policy steering to
+    # the middle of the table instead of the cube; offsets make the direction the whole signal.
+    relative_actions: bool = True
 
 
 class DemoArm(Embodiment):
@@ -46,4 +51,9 @@ class DemoArm(Embodiment):
 
     def action_keys(self) -> Sequence[VectorKey]:
         c = self.config
-        return [VectorKey(c.action_key, ACTION_DIM, c.action_norm, skip_norm_dims=(GRIPPER_DIM,))]
+        if not c.relative_actions:
+            return [VectorKey(c.action_key, ACTION_DIM, c.action_norm, skip_norm_dims=(GRIPPER_DIM,))]
+        return [
+            VectorKey(c.action_key, 3, c.action_norm, relative_to=c.state_key, ref_start=0, stepwise=True),
+            VectorKey(c.action_key, 1, "identity", start=GRIPPER_DIM),
+        ]

@@ -121,6 +121,8 @@ class HFCausalLMHandle:
 PRESETS: dict[str, dict[str, Any]] = {
     # tests: small decoder, the smallest BPE that still merges (256 byte symbols + 64 merges)
     "tiny": {"horizon": 8, "vocab_size": 320, "width": 32, "depth": 2, "heads": 2},
+    # README demo on a 2-core CPU (recipes/head/fast.yaml): a small own decoder
+    "demo": {"vocab_size": 1024, "width": 128, "depth": 2, "heads": 4},
     # own decoder over a vision-only backbone
     "base": {"horizon": 10, "vocab_size": 1024, "width": 512, "depth": 6, "heads": 8},
     # pi0-FAST: tokens decoded by the VLM (the decoder fields are then unused)
@@ -135,6 +137,8 @@ class FastConfig:
     vocab_size: int = 1024  # BPE ids requested (>= 257: byte-level symbols come first)
     scale: float = 10.0  # DCT coefficients are multiplied by this before rounding
     min_frequency: int = 2
+    # a folder written by ``plug-vla tokenizer fit``: used as is instead of fitting at train time
+    tokenizer: str | None = None
     # own decoder (backbones without a language model)
     width: int = 512
     depth: int = 6
@@ -237,16 +241,24 @@ class FastHead(Head):
     def __init__(self, config: FastConfig, spec: HeadSpec, assets: Path | None = None) -> None:
         super().__init__(config, spec, assets)
         h, d = config.horizon, spec.action_dim
-        if FastTokenizer.exists(assets):
-            tok = FastTokenizer.load(assets)  # type: ignore[arg-type]
+        source = assets if FastTokenizer.exists(assets) else config.tokenizer
+        if source is not None:
+            if not FastTokenizer.exists(source):
+                raise ContractError(f"head.tokenizer: no fitted FAST tokenizer in {source} (plug-vla tokenizer fit)")
+            tok = FastTokenizer.load(source)
             if (tok.horizon, tok.action_dim) != (h, d):
                 raise ContractError(
-                    f"FAST tokenizer in {assets} was fitted for chunks ({tok.horizon}, {tok.action_dim}), "
+                    f"FAST tokenizer in {source} was fitted for chunks ({tok.horizon}, {tok.action_dim}), "
                     f"the head predicts ({h}, {d})"
+                )
+            if tok.vocab_size > config.vocab_size:
+                raise ContractError(
+                    f"FAST tokenizer in {source} has {tok.vocab_size} ids, head.vocab_size is {config.vocab_size}"
                 )
         else:
             tok = FastTokenizer(h, d, config.scale, config.vocab_size, config.min_frequency)
         self.tokenizer = tok
+        self.needs_fit = not tok.fitted  # type: ignore[misc]  # per instance: a given tokenizer is kept
         self.bos, self.eos = config.vocab_size, config.vocab_size + 1
         self.num_ids = config.vocab_size + 2
         self.max_tokens = config.max_tokens or 2 * h * d + 1

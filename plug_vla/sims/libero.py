@@ -69,12 +69,32 @@ def ensure_libero_config() -> Path:
     if own and (Path(own) / "config.yaml").is_file():
         return Path(own)
     cfg = libero_config_dir()
-    if not (cfg / "config.yaml").is_file():
+    if not _config_matches_install(cfg / "config.yaml"):
         msg = setup_libero()
-        if not (cfg / "config.yaml").is_file():
+        if not _config_matches_install(cfg / "config.yaml"):
             raise RuntimeError(f"cannot configure LIBERO: {msg}")
     os.environ["LIBERO_CONFIG_PATH"] = str(cfg)
     return cfg
+
+
+def _config_matches_install(path: Path) -> bool:
+    """Our config exists and points at the installed libero package (another checkout or venv
+    sharing PLUG_VLA_HOME may have written one for its own, possibly deleted, install)."""
+    import importlib.util
+
+    import yaml
+
+    if not path.is_file():
+        return False
+    try:
+        cfg = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError:
+        return False
+    spec = importlib.util.find_spec("libero")
+    if spec is None or not spec.submodule_search_locations:
+        return True  # nothing to compare with; the import below reports the missing package
+    root = Path(next(iter(spec.submodule_search_locations))) / "libero"
+    return str(cfg.get("benchmark_root", "")) == str(root) and Path(str(cfg.get("bddl_files", ""))).is_dir()
 
 
 def quat2axisangle(quat: np.ndarray) -> np.ndarray:

@@ -34,6 +34,8 @@ HOVER_MARGIN = 0.03  # fingertips this far above anything around the grasp while
 MAX_EEF_Z = 1.30  # highest carry height the arm reaches comfortably (world z; table top at 0.90)
 EMPTY_GRIP = 0.004  # finger qpos below this after closing: nothing between the fingers
 STALL_STEPS = 12  # steps without progress before a grasp attempt is given up
+CLOSE_ENOUGH = 0.015  # a descent stalled this close to the grasp point closes there
+QUARTER_TURN = 1.2  # |yaw| beyond this (rad): pick the sign by the wrist joint's room
 
 
 def _axis_angle(rot: np.ndarray) -> np.ndarray:
@@ -212,6 +214,7 @@ class LiberoPickPlaceExpert:
         self._others = [(n, g) for n, g in others if len(g)]
         self.kind = "bowl" if any(b in obj for b in BOWLS) else "box"
         self._rot0 = self._eef(env)[1]
+        self._q7 = float(env.raw_obs["robot0_joint_pos"][6])
         self._cands = self._plan_grasps(env)
         self._next_grasp(env)
 
@@ -235,9 +238,17 @@ class LiberoPickPlaceExpert:
         return c, np.abs(local).max(0), yaw
 
     def _yaw_for(self, axis_angle: float) -> float:
-        """Gripper yaw (relative to its start) that makes the fingers close along world ``axis_angle``."""
+        """Gripper yaw (relative to its start) that makes the fingers close along world ``axis_angle``.
+
+        The fingers are symmetric, so yaw and yaw +- pi grasp alike; near a quarter turn the sign
+        that turns the last wrist joint back toward the middle of its range wins (measured: a
+        negative yaw raises q7, which starts near 0.8 of its +-2.9 rad range).
+        """
         fingers = float(np.arctan2(self._rot0[1, 1], self._rot0[0, 1]))
-        return float((axis_angle - fingers + np.pi / 2.0) % np.pi - np.pi / 2.0)
+        yaw = float((axis_angle - fingers + np.pi / 2.0) % np.pi - np.pi / 2.0)
+        if abs(yaw) > QUARTER_TURN and np.sign(yaw) != np.sign(self._q7 or 1.0):
+            yaw -= float(np.sign(yaw)) * np.pi
+        return yaw
 
     def _plan_grasps(self, env: LiberoEnv) -> list[Grasp]:
         """Candidate grasps, best first: clearance at the grasp and at the placement, then preference."""
@@ -343,9 +354,10 @@ class LiberoPickPlaceExpert:
             return a
         if self.phase == "descend":
             a, d = self._move(env, self.grasp, 0.5, OPEN)
-            if d < 0.006:
+            stalled = self._stalled(d)
+            if d < 0.006 or (stalled and d < CLOSE_ENOUGH):  # stalled close by: a finger on the rim
                 self.phase, self._count = "close", 0
-            elif self._stalled(d):
+            elif stalled:
                 return self._retry(env)
             return a
         if self.phase == "close":

@@ -77,3 +77,23 @@ def test_standin_tokenizer_uses_the_config_ids(name):
     ids = tok(image_tok + text, add_special_tokens=False)["input_ids"]
     assert ids[0] == model.config.image_token_id and tok.decode(ids[1:]) == text
     assert max(tok.get_vocab().values()) < model.config.get_text_config().vocab_size
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_show_backbone_prints_full_size_counts(name, capsys):
+    """``plug-vla show backbone <name>``: every published preset with its meta-device count, the
+    published count and its source, within 1%."""
+    from plug_vla.cli import main
+
+    assert main(["show", "backbone", name]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("preset") and "published" in line)
+    rows = {line.split()[0]: line.split() for line in lines[header + 1 :] if line.strip()}
+    cls = BACKBONES.get(name)
+    assert set(rows) == set(cls.PUBLISHED) and rows
+    for preset, cols in rows.items():
+        built, published = int(cols[1].replace(",", "")), int(cols[2].replace(",", ""))
+        assert published == cls.PUBLISHED[preset][0]
+        assert abs(built - published) <= 0.01 * published, (preset, built, published)
+        assert abs(float(cols[3].rstrip("%"))) <= 1.0
+        assert " ".join(cols[4:]) == " ".join(cls.PUBLISHED[preset][1].split()) != ""  # the cited source

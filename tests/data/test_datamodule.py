@@ -153,3 +153,35 @@ def test_vlm_cotraining_batches(libero_root, tmp_path) -> None:
 def test_missing_keys_fail_before_training(libero_root) -> None:
     with pytest.raises(Exception, match="lacks keys.*observation.images.laptop"):
         dm_for([libero_root], koch()).setup()
+
+
+def test_resumable_sampler_order_position_and_ranks() -> None:
+    """The epoch order is a function of (seed, epoch); a resume after k samples yields the rest of it;
+    ranks take disjoint interleaved shares of the same order."""
+    from plug_vla.data.datamodule import ResumableSampler
+
+    w = torch.tensor([1.0, 2.0, 3.0, 4.0, 0.0, 5.0])
+    a, b = ResumableSampler(w, 40, seed=7), ResumableSampler(w, 40, seed=7)
+    e0 = list(a)
+    assert e0 == list(b) and len(e0) == len(a) == 40 and 4 not in e0  # zero weight: never drawn
+    a.set_epoch(1)
+    assert list(a) != e0
+    b.resume(1, 12)
+    assert list(b) == list(a)[12:]
+    b.set_epoch(2)  # the skip applies to the resumed epoch only
+    assert len(list(b)) == 40
+    ranks = [ResumableSampler(w, 40, seed=7, num_replicas=2, rank=r) for r in (0, 1)]
+    r0, r1 = (list(s) for s in ranks)
+    assert r0 == e0[0::2] and r1 == e0[1::2] and len(ranks[0]) == 20
+    ranks[1].resume(0, 12)  # 12 samples of the epoch consumed over both ranks
+    assert list(ranks[1]) == e0[13::2]
+
+
+def test_homogeneous_sampler_resumes_mid_epoch() -> None:
+    s = HomogeneousBatchSampler([5, 3], [1, 1], batch_size=2, num_batches=6, seed=3)
+    e0, e1 = list(s), list(s)
+    assert e0 != e1 and s.epoch == 1
+    r = HomogeneousBatchSampler([5, 3], [1, 1], batch_size=2, num_batches=6, seed=3)
+    r.resume(1, 4)  # 4 samples = 2 batches into epoch 1
+    assert list(r) == e1[2:] and r.epoch == 1
+    assert len(list(r)) == 6  # the next epoch is whole

@@ -66,6 +66,31 @@ def test_sampling_is_reproducible(name: str) -> None:
 
 
 @pytest.mark.parametrize("name", NAMES)
+def test_seeded_build_and_loss_are_reproducible(name: str) -> None:
+    """Same seed: same weights and (under the same RNG seed) the same loss and gradients; another
+    seed: other weights."""
+    a, b = build_head(name, seed=3), build_head(name, seed=3)
+    sa, sb = a.state_dict(), b.state_dict()
+    assert list(sa) == list(sb)
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    other = build_head(name, seed=4).state_dict()
+    assert any(not torch.equal(sa[k], other[k]) for k in sa if sa[k].is_floating_point())
+    feats, obs, target = make_features(B), make_obs(B), make_target(B, a.horizon)
+    losses, grads = [], []
+    for head in (a.train(), b.train()):
+        torch.manual_seed(11)  # flow heads draw noise and timesteps from the global RNG
+        loss = head.loss(feats, obs, target).loss
+        loss.backward()
+        losses.append(loss.detach())
+        grads.append([p.grad.clone() for p in head.parameters() if p.grad is not None])
+    torch.testing.assert_close(losses[0], losses[1], rtol=0, atol=0)
+    assert len(grads[0]) == len(grads[1]) > 0
+    for ga, gb in zip(*grads, strict=True):
+        torch.testing.assert_close(ga, gb, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", NAMES)
 def test_overfits_a_fixed_batch(name: str) -> None:
     """Loss on one fixed batch falls >= 10x within a bounded number of CPU steps (flow heads draw
     fresh noise and timesteps every step; progress is measured under one fixed seed)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import subprocess
@@ -111,20 +112,11 @@ def _clean_env() -> dict[str, str]:
     return env
 
 
-@pytest.fixture(scope="session")
-def serve_process(served_policy_dir: Path) -> Iterator[ServeProcess]:
+@contextlib.contextmanager
+def start_serve(policy_dir: Path, *extra: str) -> Iterator[ServeProcess]:
     """``plug-vla serve <dir> --port 0`` as a real subprocess, ready once it prints its address."""
-    cmd = [
-        sys.executable,
-        "-m",
-        "plug_vla.cli",
-        "serve",
-        str(served_policy_dir),
-        "--port",
-        "0",
-        "--torch-threads",
-        "1",
-    ]
+    cmd = [sys.executable, "-m", "plug_vla.cli", "serve", str(policy_dir), "--port", "0", "--torch-threads", "1",
+           *extra]  # fmt: skip
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_clean_env(), cwd=str(REPO)
     )
@@ -164,6 +156,12 @@ def serve_process(served_policy_dir: Path) -> Iterator[ServeProcess]:
             proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+@pytest.fixture(scope="session")
+def serve_process(served_policy_dir: Path) -> Iterator[ServeProcess]:
+    with start_serve(served_policy_dir) as sp:
+        yield sp
 
 
 @pytest.fixture(scope="session")

@@ -6,6 +6,8 @@ runs as a subprocess script: it cannot import plug_vla, so every byte it exchang
 
 from __future__ import annotations
 
+import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -106,6 +108,7 @@ def test_openpi_websocket_client_against_plug_vla_serve(
     served = np.load(tmp_path / "actions.npy", allow_pickle=False)
     np.testing.assert_allclose(served, local.predict_action(obs, PROMPT), atol=1e-6, rtol=0)
     assert serve_process.proc.poll() is None  # the server survived all of it
+    assert serve_process.host == "127.0.0.1"  # started without --host: bound to loopback only
     assert any("req" in line and "infer" in line for line in serve_process.lines)  # per-request timing log
 
 
@@ -201,7 +204,10 @@ def test_parity_per_step_in_closed_loop(serve_process: ServeProcess, local_polic
 def test_plug_vla_eval_with_server(
     serve_process: ServeProcess, served_policy_dir: Path, local_policy: Any, tmp_path: Path
 ) -> None:
-    """``plug-vla eval <dir> --server`` (cli.py's existing path) runs its episodes through the server."""
+    """``plug-vla eval <dir> --server`` runs a full MuJoCo episode (to success or the step cap) through the
+    server; tests/serve/test_trained_parity.py does the same with the trained demo policy."""
+    from plug_vla.sims.mujoco.env import MujocoPickConfig
+
     size = int(local_policy.embodiment.cameras()[0].shape[1])
     before = sum("req" in line and " ok:" in line for line in serve_process.lines)
     r = run_cli(
@@ -209,7 +215,6 @@ def test_plug_vla_eval_with_server(
         str(served_policy_dir),
         "sim=mujoco",
         f"sim.image_size={size}",
-        "sim.max_steps=6",
         "episodes=1",
         "video=false",
         f"out={tmp_path / 'eval'}",
@@ -219,5 +224,11 @@ def test_plug_vla_eval_with_server(
     )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     assert (tmp_path / "eval" / "summary.json").exists()
-    after = sum("req" in line and " ok:" in line for line in serve_process.lines)
-    assert after > before  # the episode's chunks came from the server
+    (ep,) = (tmp_path / "eval" / "episodes").glob("*.json")
+    rec = json.loads(ep.read_text())
+    assert rec["success"] or rec["steps"] == MujocoPickConfig().max_steps, rec
+    chunks = -(-rec["steps"] // local_policy.head.horizon)
+    deadline = time.monotonic() + 10  # the server's log lines arrive through a pipe
+    while sum("req" in line and " ok:" in line for line in serve_process.lines) - before < chunks:
+        assert time.monotonic() < deadline, "the episode's chunks did not all come from the server"
+        time.sleep(0.2)

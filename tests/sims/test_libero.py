@@ -7,6 +7,7 @@ Kept under about a minute on 2 cores: one env with cameras (one task), one witho
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import subprocess
 import sys
@@ -17,6 +18,7 @@ import pytest
 
 from plug_vla.evaluate import build_actor, run_episode
 from plug_vla.registry import EMBODIMENTS, SIMS
+from tests.conftest import run_cli
 
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("libero") is None, reason="libero not installed (.[sims])"
@@ -137,3 +139,25 @@ def test_zero_action_fails(fast_env) -> None:
     np.testing.assert_array_equal(actor.act(fast_env, {}), [0, 0, 0, 0, 0, 0, -1])  # LIBERO's no-op
     rec = run_episode(fast_env, actor, seed=0, task=PLATE, init_state=0)
     assert not rec.success and rec.steps == fast_env.task.max_steps and rec.interventions == 0
+
+
+def test_cli_eval_prints_the_per_task_table(tmp_path: Path) -> None:
+    """``plug-vla eval --no-policy sim=libero``: one official episode per actor, the per-task table."""
+    r = run_cli(
+        "eval", "--no-policy", "sim=libero", "suite=libero_goal", f"task_ids=[{PLATE}]", "episodes=1",
+        "cameras=false", "video=0", f"out={tmp_path}", timeout=600,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    lines = r.stdout.splitlines()
+    rows = [ln.split() for ln in lines if ln.strip().startswith(f"[{PLATE}] put the bowl on the plate")]
+    assert [row[-2:] for row in rows] == [["1", "100.0%"], ["1", "0.0%"]], r.stdout  # expert, then zero
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["suites"]["expert"]["libero_goal"]["tasks"][str(PLATE)]["success"] == 1.0
+    assert summary["suites"]["zero"]["libero_goal"]["success"] == 0.0
+    recs = [json.loads(p.read_text()) for p in sorted((tmp_path / "episodes").glob("*.json"))]
+    assert {(d["actor"], d["init_state"], d["suite"]) for d in recs} == {
+        ("expert", 0, "libero_goal"),
+        ("zero", 0, "libero_goal"),
+    }
+    zero = next(d for d in recs if d["actor"] == "zero")
+    assert zero["steps"] == 300 and not zero["success"]  # libero_goal's cap, after the settle steps

@@ -1,0 +1,86 @@
+"""``plug-vla data inspect | validate | stats <dataset>``: the dataset preflight on the command line.
+
+``validate`` exits 1 when it finds problems (each naming its key and episodes), so a script can
+stop before training; ``plug-vla train`` runs the same checks itself and refuses to start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+
+def _embodiment(args: argparse.Namespace) -> Any:
+    """``--embodiment NAME [key=value ...]``: a registered embodiment with a typed config."""
+    if not args.embodiment:
+        if args.overrides:
+            from plug_vla.config import ConfigError
+
+            raise ConfigError("embodiment config overrides given without --embodiment NAME")
+        return None
+    from plug_vla.build import select
+    from plug_vla.cli import _kv
+    from plug_vla.registry import EMBODIMENTS
+
+    sel = select("embodiment", EMBODIMENTS, {"name": args.embodiment, **_kv(args.overrides)})
+    return sel.cls(sel.config)
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from plug_vla.data.validate import inspect
+
+    print(inspect(args.root, args.repo_id))
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from plug_vla.data.validate import validate
+
+    emb = _embodiment(args)
+    problems = validate(args.root, args.repo_id, embodiment=emb, tolerance_s=args.tolerance_s)
+    for p in problems:
+        print(p)
+    what = f" for embodiment {emb.name}" if emb is not None else ""
+    if problems:
+        print(f"{len(problems)} problem(s) in {args.root}{what}", file=sys.stderr)
+        return 1
+    print(f"{args.root}: no problems{what}")
+    return 0
+
+
+def cmd_stats(args: argparse.Namespace) -> int:
+    from plug_vla.data.validate import stats
+
+    print(
+        stats(args.root, args.repo_id, embodiment=_embodiment(args), horizon=args.horizon, as_json=args.json)
+    )
+    return 0
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("data", help="dataset preflight: inspect | validate | stats <dataset>")
+    dsub = p.add_subparsers(dest="data_cmd", metavar="ACTION", required=True)
+    for name, fn, text in (
+        ("inspect", cmd_inspect, "format, fps, sizes, features with shapes and codecs, tasks"),
+        ("validate", cmd_validate, "every problem with its key and episodes; exit 1 if any"),
+        ("stats", cmd_stats, "meta/stats.json, or with --embodiment the model-space stats training uses"),
+    ):
+        s = dsub.add_parser(name, help=text)
+        s.add_argument("root", help="the dataset folder (meta/info.json inside)")
+        s.add_argument("--repo-id", default=None)
+        if name != "inspect":
+            s.add_argument(
+                "--embodiment", default=None, help="check against / normalize like this embodiment"
+            )
+            s.add_argument(
+                "overrides", nargs="*", help="embodiment config, e.g. image_shapes={front: [3,64,64]}"
+            )
+        if name == "validate":
+            s.add_argument("--tolerance-s", type=float, default=1e-4, help="timestamp drift tolerance")
+        if name == "stats":
+            s.add_argument(
+                "--horizon", type=int, default=None, help="action chunk length for the model stats"
+            )
+            s.add_argument("--json", action="store_true")
+        s.set_defaults(fn=fn)

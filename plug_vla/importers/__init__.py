@@ -1,0 +1,1 @@
+"""Converters from other frameworks' saved policies into plug_vla policy directories."""

@@ -1,0 +1,50 @@
+"""bench/g0tiny_infer.py and bench/g0tiny_train.py (issues #8, #10) on the CPU at tiny size: the device
+benches' code paths end to end (lerobot's SmolVLA built, saved, imported; parity; each variant runs).
+No timing is asserted: speed is measured on the device."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def run(script: str, tmp_path: Path, *args: str) -> dict:
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "bench" / script), "--tiny", "--out", str(tmp_path), *args],
+        cwd=tmp_path, capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return json.loads((tmp_path / script.replace(".py", ".json")).read_text())
+
+
+def test_infer_tiny(tmp_path: Path) -> None:
+    res = run("g0tiny_infer.py", tmp_path, "--warmup", "0", "--iters", "2", "--variants", "policy,eager")
+    par = res["parity"]
+    assert par["pass"]
+    assert max(par["engine_fp32_vs_lerobot_fp32"] + par["policy_fp32_vs_lerobot_fp32"]) < 1e-5
+    names = [r["name"] for r in res["runs"]]
+    assert names == ["lerobot_fp32", "ours_policy_modules_fp32", "ours_engine_eager"]
+    for r in res["runs"]:
+        assert r["host_ms"]["n"] == 2 and math.isfinite(r["host_ms"]["p50"])
+    assert {"vision_ms", "prefix_ms", "step_ms"} <= set(res["runs"][0])
+    c = res["config"]["counts"]
+    assert (c["joint"], c["cross"], c["horizon"], c["steps"]) == (2, 2, 32, 10)
+    assert res["floors"]["flops"]["total"] > 0 and res["floors"]["bytes"]["total"] > 0
+
+
+def test_train_tiny(tmp_path: Path) -> None:
+    res = run("g0tiny_train.py", tmp_path, "--warmup", "0", "--iters", "1", "--no-baseline-full")
+    assert res["loss_parity"]["rel"] < 1e-5
+    rows = {(r["name"], r["mode"]): r for r in res["runs"]}
+    assert set(rows) == {("lerobot", "expert"), ("ours", "expert"), ("ours", "full")}
+    assert rows[("lerobot", "expert")]["trainable"] == rows[("ours", "expert")]["trainable"]
+    assert rows[("ours", "full")]["trainable"] > rows[("ours", "expert")]["trainable"]
+    for r in rows.values():
+        assert r["samples_per_s"] > 0 and math.isfinite(r["mfu_798"])
+    assert rows[("ours", "expert")]["loader"]["samples_per_s"] > 0
+    assert 0.0 <= rows[("ours", "expert")]["data_wait_fraction"] <= 1.0

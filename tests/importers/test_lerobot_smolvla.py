@@ -1,0 +1,236 @@
+"""``plug-vla import lerobot``: a tiny SmolVLA built and saved by lerobot 0.6.1 itself, imported through
+the CLI, predicts lerobot's action chunks (same inputs, same noise, float32), trains on lerobot's loss
+and gradients, and the fast engine (plug_vla.accel.smolvla) computes the same function."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from plug_vla.config import ConfigError
+from tests.backbones.vlm_util import save_tiny_pretrained
+from tests.conftest import run_cli
+
+IMG = (3, 24, 20)  # not the model's 32 px: lerobot's resize-with-pad runs (left/top black bars)
+STATE, ACTION, CHUNK = 5, 3, 6
+CAMS = ("observation.images.front", "observation.images.wrist")
+TOL = 1e-5
+
+
+def tiny_vlm(folder: Path) -> Path:
+    """The tiny SmolVLM2 hub-layout folder, with the special-token names lerobot's SmolVLA reads."""
+    save_tiny_pretrained("smolvlm", folder)
+    cfg_path = folder / "tokenizer_config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["extra_special_tokens"] = {
+        "fake_image_token": "<fake_token_around_image>",
+        "image_token": "<image>",
+        "end_of_utterance_token": "<end_of_utterance>",
+        "global_image_token": "<global-img>",
+    }
+    cfg_path.write_text(json.dumps(cfg))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def lerobot_policy(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+    from transformers.models.smolvlm import processing_smolvlm
+
+    if processing_smolvlm.num2words is None:  # spells out video durations; images never use it
+        processing_smolvlm.num2words = str
+    root = tmp_path_factory.mktemp("lerobot_smolvla")
+    vlm = tiny_vlm(root / "vlm")
+    inputs = {k: PolicyFeature(type=FeatureType.VISUAL, shape=IMG) for k in CAMS}
+    inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(STATE,))
+    cfg = SmolVLAConfig(
+        vlm_model_name=str(vlm),
+        load_vlm_weights=False,
+        chunk_size=CHUNK,
+        n_action_steps=CHUNK,
+        num_steps=4,
+        num_vlm_layers=2,
+        max_state_dim=8,
+        max_action_dim=6,
+        resize_imgs_with_padding=(32, 32),
+        tokenizer_max_length=12,
+        input_features=inputs,
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION,))},
+        device="cpu",
+        push_to_hub=False,
+    )
+    torch.manual_seed(0)
+    policy = SmolVLAPolicy(cfg)
+    with torch.no_grad():  # lerobot zero-inits nothing we rely on, but make every tensor count
+        for p in policy.parameters():
+            p.add_(torch.randn_like(p) * 0.02)
+    g = torch.Generator().manual_seed(1)
+    stats = {
+        "observation.state": {"mean": torch.randn(STATE, generator=g), "std": torch.rand(STATE, generator=g) + 0.5},
+        "action": {"mean": torch.randn(ACTION, generator=g), "std": torch.rand(ACTION, generator=g) + 0.5},
+    }
+    pre, post = make_smolvla_pre_post_processors(cfg, dataset_stats=stats)
+    src = root / "policy"
+    policy.save_pretrained(src)
+    pre.save_pretrained(src)
+    post.save_pretrained(src)
+    return {"src": src, "vlm": vlm, "root": root, "policy": policy.eval(), "pre": pre, "post": post}
+
+
+@pytest.fixture(scope="module")
+def imported(lerobot_policy: dict[str, Any]) -> Path:
+    out = lerobot_policy["root"] / "ours"
+    r = run_cli("import", "lerobot", str(lerobot_policy["src"]), str(out), "--vlm", str(lerobot_policy["vlm"]))
+    assert r.returncode == 0, r.stderr
+    assert "flow head (pattern smolvla" in r.stdout
+    return out
+
+
+def sample(seed: int, b: int = 1) -> dict[str, Any]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "images": {k: torch.randint(0, 256, (b, *IMG), dtype=torch.uint8, generator=g) for k in CAMS},
+        "state": torch.randn(b, STATE, generator=g) * 2,
+        "actions": torch.randn(b, CHUNK, ACTION, generator=g),
+        "noise": torch.randn(b, CHUNK, 6, generator=g),
+        "time": torch.rand(b, generator=g) * 0.9 + 0.05,
+    }
+
+
+def lerobot_batch(s: dict[str, Any], tasks: list[str]) -> dict[str, Any]:
+    batch: dict[str, Any] = {k: v.float() / 255.0 for k, v in s["images"].items()}
+    batch.update({"observation.state": s["state"], "task": tasks})
+    return batch
+
+
+def test_imported_policy_predicts_lerobots_chunks(lerobot_policy: dict[str, Any], imported: Path) -> None:
+    from plug_vla.accel.smolvla import SmolVLAEngine
+    from plug_vla.policy import VLAPolicy
+
+    lr, pre, post = lerobot_policy["policy"], lerobot_policy["pre"], lerobot_policy["post"]
+    ours = VLAPolicy.from_dir(imported)
+    engine = SmolVLAEngine(ours, dtype=torch.float32)
+    cfg = json.loads((imported / "config.json").read_text())
+    assert cfg["head"]["pattern"] == "smolvla" and cfg["backbone"]["prefix"] == "smolvla"
+    assert [layer.kind for layer in ours.head.layers] == ["joint", "cross"]
+    tasks = ["pick up the red cube", "open the top drawer then close it and put the cup on the plate"]
+    for seed, task in enumerate(tasks):
+        s = sample(10 + seed)
+        with torch.no_grad():
+            ref = post(lr.predict_action_chunk(pre(lerobot_batch(s, [task])), noise=s["noise"].clone()))[0].numpy()
+        raw = {k: v[0].numpy() for k, v in s["images"].items()}
+        got = ours.predict_action(
+            {**raw, "observation.state": s["state"][0].numpy()}, task, noise=s["noise"].clone()
+        )
+        assert got.shape == ref.shape == (CHUNK, ACTION)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=TOL)
+        assert np.abs(ref).max() > 0.1  # the comparison is not between near-zero chunks
+        cams = {c.name: raw[c.key] for c in engine.cams}
+        fast = engine.predict(cams, s["state"][0].numpy(), task, noise=s["noise"].clone())
+        np.testing.assert_allclose(fast, ref, rtol=0, atol=TOL)
+        hwc = {k: np.ascontiguousarray(v.transpose(1, 2, 0)) for k, v in cams.items()}
+        np.testing.assert_allclose(engine.predict(hwc, s["state"][0].numpy(), task, noise=s["noise"].clone()), fast)
+    other = engine.predict(cams, s["state"][0].numpy(), task)  # fresh noise: a different chunk
+    assert np.abs(other - fast).max() > 1e-3
+
+
+def test_imported_policy_trains_on_lerobots_loss_and_gradients(
+    lerobot_policy: dict[str, Any], imported: Path
+) -> None:
+    """Same batch, noise and time: the loss and the gradients of the trained parameters agree."""
+    from plug_vla.accel.smolvla import SmolVLAEngine
+    from plug_vla.contracts import ActionTarget
+    from plug_vla.heads.base import masked_mean
+    from plug_vla.policy import VLAPolicy
+
+    lr, pre = lerobot_policy["policy"], lerobot_policy["pre"]
+    ours = VLAPolicy.from_dir(imported)
+    b, tasks = 2, ["pick up the red cube", "open the drawer"]
+    s = sample(20, b)
+    is_pad = torch.zeros(b, CHUNK, dtype=torch.bool)
+    is_pad[1, 4:] = True
+    batch = pre({**lerobot_batch(s, tasks), "action": s["actions"], "action_is_pad": is_pad})
+    lr.train()
+    lr.zero_grad()
+    ref, _ = lr.forward(batch, noise=s["noise"].clone(), time=s["time"].clone())
+    ref.backward()
+    lr.eval()
+
+    # our policy's own modules: backbone prefix + state token through the LM + the expert
+    ours.train()
+    raw = {k: v for k, v in s["images"].items()}
+    obs, target = ours.embodiment.encode(
+        {**raw, "observation.state": s["state"], "task": tasks, "action": s["actions"], "action_is_pad": is_pad}
+    )
+    head = ours.head
+    feats = ours.backbone.encode(obs, want_layer_kv=True)
+    t = s["time"].view(b, 1, 1)
+    x_t = t * s["noise"] + (1 - t) * target.actions
+    v = head.smolvla_velocity(x_t, s["time"], head.smolvla_context(feats, obs.state))
+    loss = masked_mean((v - (s["noise"] - target.actions)) ** 2, ActionTarget(target.actions, is_pad, target.dim_mask))
+    loss.backward()
+    assert abs(loss.item() - ref.item()) < TOL * max(1.0, ref.item())
+
+    pairs = {
+        "model.state_proj.weight": head.state_proj.weight,
+        "model.action_in_proj.weight": head.action_in.weight,
+        "model.vlm_with_expert.lm_expert.layers.0.self_attn.k_proj.weight": head.layers[0].k.weight,
+        "model.vlm_with_expert.lm_expert.layers.1.self_attn.v_proj.weight": head.layers[1].prefix_kv.v.weight,
+        "model.vlm_with_expert.lm_expert.layers.1.mlp.down_proj.weight": head.layers[1].mlp.down.weight,
+    }
+    named = dict(lr.named_parameters())
+    for name, p in pairs.items():
+        assert p.grad is not None and named[name].grad is not None, name
+        torch.testing.assert_close(p.grad, named[name].grad, rtol=1e-4, atol=1e-6, msg=name)
+
+    # the engine's loss (frozen-VLM split and the full joint pass) is the same number
+    engine = SmolVLAEngine(ours, dtype=torch.float32)
+    rows = [engine.tokens(task) for task in tasks]
+    ids = torch.tensor([r[0] for r in rows])
+    tmask = torch.arange(engine.text_len)[None] < torch.tensor([r[1] for r in rows])[:, None]
+    images = torch.stack([s["images"][c.key] for c in engine.cams], 1)
+    for full in (False, True):
+        got = engine.loss(
+            images, torch.ones(b, len(CAMS), dtype=torch.bool), ids, tmask, s["state"], s["actions"], is_pad,
+            full=full, noise=s["noise"].clone(), time=s["time"].clone(),
+        )  # fmt: skip
+        assert abs(got.item() - ref.item()) < TOL * max(1.0, ref.item()), (full, got.item(), ref.item())
+
+
+def test_import_refuses_what_it_cannot_reproduce(lerobot_policy: dict[str, Any], tmp_path: Path) -> None:
+    from plug_vla.importers.lerobot_smolvla import import_smolvla
+
+    src = tmp_path / "src"
+    src.mkdir()
+    cfg = json.loads((lerobot_policy["src"] / "config.json").read_text())
+    for name in ("model.safetensors", "policy_preprocessor.json"):
+        (src / name).symlink_to(lerobot_policy["src"] / name)
+    (src / "config.json").write_text(json.dumps({**cfg, "vlm_model_name": str(tmp_path / "nowhere")}))
+    with pytest.raises(ConfigError, match="--vlm"):
+        import_smolvla(src, tmp_path / "out")
+    (src / "config.json").write_text(json.dumps({**cfg, "add_image_special_tokens": True}))
+    with pytest.raises(ConfigError, match="add_image_special_tokens"):
+        import_smolvla(src, tmp_path / "out")
+    (src / "config.json").write_text(json.dumps({**cfg, "type": "pi0"}))
+    with pytest.raises(ConfigError, match="smolvla"):
+        import_smolvla(src, tmp_path / "out")
+    with pytest.raises(FileNotFoundError, match="not a lerobot policy directory"):
+        import_smolvla(tmp_path / "missing", tmp_path / "out")
+
+
+def test_import_help_names_what_it_needs(capsys: pytest.CaptureFixture[str]) -> None:
+    from plug_vla.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["import", "lerobot", "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "--vlm" in out and "policy_preprocessor.json" in out and "SmolVLA" in out
