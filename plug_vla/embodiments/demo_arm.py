@@ -31,10 +31,9 @@ class DemoArmConfig(EmbodimentConfig):
     # min_max puts the EEF targets in [-1, 1] (what flow / diffusion heads expect)
     action_norm: NormMode = "min_max"
     # xyz targets as offsets from the gripper position at the chunk's first frame, one set of stats
-    # per chunk step (pi0-style chunk-relative actions). Absolute targets are ~95% "copy the state":
-    # the L1 loss was low (0.03) while held-out success stayed at 14-20%, the policy steering to
-    # the middle of the table instead of the cube; offsets make the direction the whole signal.
-    relative_actions: bool = True
+    # per chunk step (pi0-style chunk-relative actions). Off by default: measured on the demo at
+    # 1500 steps it gave 18% held-out success against 20% for absolute targets (docs: #2 notes).
+    relative_actions: bool = False
 
 
 class DemoArm(Embodiment):
