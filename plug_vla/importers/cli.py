@@ -20,7 +20,7 @@ inputs and noise, and loads anywhere a policy directory does (plug-vla eval / se
 
 The VLM's own config.json and tokenizer are not inside a lerobot policy directory: lerobot reads
 them from the config's vlm_model_name. Pass that folder with --vlm unless vlm_model_name is
-already a local folder or the model is in the Hugging Face cache (nothing is downloaded).
+already a local folder (nothing is looked up in a hub or its cache).
 
 example:
   plug-vla import lerobot outputs/train/smolvla/checkpoints/last/pretrained_model my_policy \\

@@ -5,7 +5,7 @@ and its processor pipelines (``policy_preprocessor.json`` / ``policy_postprocess
 normalizer's statistics in ``*_normalizer_processor.safetensors``). The VLM's architecture and
 tokenizer are not in that directory: lerobot reads them from ``vlm_model_name`` (a hub id or a
 folder), so the importer needs that folder locally (``vlm=``, or ``vlm_model_name`` when it is a
-folder, or the Hugging Face cache).
+folder); it never looks a name up in a hub or its cache.
 
 The result is our ``smolvlm`` backbone (``prefix: smolvla``: lerobot's prefix layout, the kept text
 layers, lerobot's resize-with-pad) with our ``flow`` head (``pattern: smolvla``: the same Llama
@@ -84,15 +84,10 @@ def find_vlm(cfg: dict[str, Any], vlm: Path | None) -> Path:
     name = str(cfg.get("vlm_model_name", ""))
     if (Path(name) / "config.json").is_file():
         return Path(name)
-    try:
-        from huggingface_hub import snapshot_download
-
-        return Path(snapshot_download(name, local_files_only=True))
-    except Exception:  # noqa: BLE001 - not cached / not a hub id
-        pass
+    # local folders only: nothing here looks a name up in a hub or its cache
     raise ConfigError(
-        f"the policy's VLM {name!r} is not a local folder nor in the Hugging Face cache: download it "
-        "(config.json + tokenizer files suffice) and pass --vlm <folder>"
+        f"the policy's VLM {name!r} is not a local folder: put its config.json + tokenizer files in "
+        "a folder and pass --vlm <folder>"
     )
 
 
