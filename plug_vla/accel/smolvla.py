@@ -258,6 +258,9 @@ class SmolVLAEngine:
         self.source = list(head.source_layer)
         self.horizon, self.a_dim, self.width = head.horizon, head.action_dim, int(hc.width)
         self.num_steps = int(hc.num_steps)
+        # lerobot scales image embeddings by sqrt(C) rounded to their dtype, text ones by the float;
+        # a Python number, so the chunk makes no host-to-device copy (CUDA graphs refuse them)
+        self.img_scale = float(torch.tensor(math.sqrt(bb.feature_dim), dtype=dtype))
         mean, std = bb.mean_std
         self.mean = torch.tensor(mean, device=self.device).view(1, 3, 1, 1)
         self.std = torch.tensor(std, device=self.device).view(1, 3, 1, 1)
@@ -445,11 +448,8 @@ class SmolVLAEngine:
         """[images, text, padding, state] embeddings (B, N, C) and validity (B, N); a zero state
         token when ``state_emb`` is None (its slot is replaced later)."""
         b, c = feats.shape[0], feats.shape[-1]
-        scale = math.sqrt(c)
-        # lerobot scales images by sqrt(C) rounded to their dtype, text by the float; a Python number
-        # here (no host-to-device copy inside a CUDA graph)
-        img = feats * float(torch.tensor(scale, dtype=feats.dtype))
-        txt = F.embedding(ids, p["embed"]) * scale
+        img = feats * self.img_scale
+        txt = F.embedding(ids, p["embed"]) * math.sqrt(c)
         n_pad = self.state_slot - img.shape[1] - txt.shape[1]
         st = state_emb if state_emb is not None else torch.zeros(b, 1, c, dtype=img.dtype, device=img.device)
         x = torch.cat([img, txt.to(img.dtype), img.new_zeros(b, n_pad, c), st.to(img.dtype)], 1)
@@ -467,8 +467,7 @@ class SmolVLAEngine:
     def prefix_mask(self, valid: Tensor) -> Tensor:
         """Additive (B, 1, N, N): prefix rows see the valid prefix (not the state); the state row all."""
         n = valid.shape[1]
-        is_state = torch.zeros(n, dtype=torch.bool, device=valid.device)
-        is_state[self.state_slot] = True
+        is_state = torch.arange(n, device=valid.device) == self.state_slot  # no host copy (CUDA graphs)
         rows = torch.where(is_state[None, :, None], valid[:, None, :], (valid & ~is_state)[:, None, :])
         return self._additive(rows)[:, None]
 

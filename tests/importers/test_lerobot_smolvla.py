@@ -74,7 +74,10 @@ def lerobot_policy(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             p.add_(torch.randn_like(p) * 0.02)
     g = torch.Generator().manual_seed(1)
     stats = {
-        "observation.state": {"mean": torch.randn(STATE, generator=g), "std": torch.rand(STATE, generator=g) + 0.5},
+        "observation.state": {
+            "mean": torch.randn(STATE, generator=g),
+            "std": torch.rand(STATE, generator=g) + 0.5,
+        },
         "action": {"mean": torch.randn(ACTION, generator=g), "std": torch.rand(ACTION, generator=g) + 0.5},
     }
     pre, post = make_smolvla_pre_post_processors(cfg, dataset_stats=stats)
@@ -88,7 +91,9 @@ def lerobot_policy(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 @pytest.fixture(scope="module")
 def imported(lerobot_policy: dict[str, Any]) -> Path:
     out = lerobot_policy["root"] / "ours"
-    r = run_cli("import", "lerobot", str(lerobot_policy["src"]), str(out), "--vlm", str(lerobot_policy["vlm"]))
+    r = run_cli(
+        "import", "lerobot", str(lerobot_policy["src"]), str(out), "--vlm", str(lerobot_policy["vlm"])
+    )
     assert r.returncode == 0, r.stderr
     assert "flow head (pattern smolvla" in r.stdout
     return out
@@ -125,7 +130,9 @@ def test_imported_policy_predicts_lerobots_chunks(lerobot_policy: dict[str, Any]
     for seed, task in enumerate(tasks):
         s = sample(10 + seed)
         with torch.no_grad():
-            ref = post(lr.predict_action_chunk(pre(lerobot_batch(s, [task])), noise=s["noise"].clone()))[0].numpy()
+            ref = post(lr.predict_action_chunk(pre(lerobot_batch(s, [task])), noise=s["noise"].clone()))[
+                0
+            ].numpy()
         raw = {k: v[0].numpy() for k, v in s["images"].items()}
         got = ours.predict_action(
             {**raw, "observation.state": s["state"][0].numpy()}, task, noise=s["noise"].clone()
@@ -137,7 +144,9 @@ def test_imported_policy_predicts_lerobots_chunks(lerobot_policy: dict[str, Any]
         fast = engine.predict(cams, s["state"][0].numpy(), task, noise=s["noise"].clone())
         np.testing.assert_allclose(fast, ref, rtol=0, atol=TOL)
         hwc = {k: np.ascontiguousarray(v.transpose(1, 2, 0)) for k, v in cams.items()}
-        np.testing.assert_allclose(engine.predict(hwc, s["state"][0].numpy(), task, noise=s["noise"].clone()), fast)
+        np.testing.assert_allclose(
+            engine.predict(hwc, s["state"][0].numpy(), task, noise=s["noise"].clone()), fast
+        )
     other = engine.predict(cams, s["state"][0].numpy(), task)  # fresh noise: a different chunk
     assert np.abs(other - fast).max() > 1e-3
 
@@ -168,14 +177,22 @@ def test_imported_policy_trains_on_lerobots_loss_and_gradients(
     ours.train()
     raw = {k: v for k, v in s["images"].items()}
     obs, target = ours.embodiment.encode(
-        {**raw, "observation.state": s["state"], "task": tasks, "action": s["actions"], "action_is_pad": is_pad}
+        {
+            **raw,
+            "observation.state": s["state"],
+            "task": tasks,
+            "action": s["actions"],
+            "action_is_pad": is_pad,
+        }
     )
     head = ours.head
     feats = ours.backbone.encode(obs, want_layer_kv=True)
     t = s["time"].view(b, 1, 1)
     x_t = t * s["noise"] + (1 - t) * target.actions
     v = head.smolvla_velocity(x_t, s["time"], head.smolvla_context(feats, obs.state))
-    loss = masked_mean((v - (s["noise"] - target.actions)) ** 2, ActionTarget(target.actions, is_pad, target.dim_mask))
+    loss = masked_mean(
+        (v - (s["noise"] - target.actions)) ** 2, ActionTarget(target.actions, is_pad, target.dim_mask)
+    )
     loss.backward()
     assert abs(loss.item() - ref.item()) < TOL * max(1.0, ref.item())
 
@@ -234,3 +251,30 @@ def test_import_help_names_what_it_needs(capsys: pytest.CaptureFixture[str]) -> 
     assert e.value.code == 0
     out = capsys.readouterr().out
     assert "--vlm" in out and "policy_preprocessor.json" in out and "SmolVLA" in out
+
+
+def test_engine_chunk_makes_no_host_copies(imported: Path) -> None:
+    """CUDA graphs refuse host-to-device copies and host syncs during capture: the chunk path must
+    create no tensor from Python data (``lift_fresh``) and read none back (``_local_scalar_dense``).
+    (Checked here on the CPU by the ops dispatched; CI has no GPU.)"""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from plug_vla.accel.smolvla import SmolVLAEngine
+    from plug_vla.policy import VLAPolicy
+
+    engine = SmolVLAEngine(VLAPolicy.from_dir(imported), dtype=torch.float32)
+    s = sample(30)
+    cams = {c.name: s["images"][c.key][0].numpy() for c in engine.cams}
+    engine.stage(cams, s["state"][0].numpy(), "pick up the red cube")
+    ops: list[str] = []
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+            ops.append(str(func))
+            return func(*args, **(kwargs or {}))
+
+    with torch.no_grad(), Record():
+        engine.run_static()
+    assert len(ops) > 100  # the chunk really ran under the recorder
+    bad = sorted({op for op in ops if "lift_fresh" in op or "_local_scalar_dense" in op or "item" in op})
+    assert bad == [], bad
