@@ -134,7 +134,7 @@ def test_plug_vla_eval_full_episodes_through_the_server(
     assert [(d["seed"], d["task"]) for d in recs] == [(rec.seed, rec.task) for rec, _ in in_process]
     for d, (rec, _) in zip(recs, in_process, strict=True):
         assert (d["success"], d["steps"]) == (rec.success, rec.steps), (d, rec)
-        assert d["success"] or d["steps"] == cap  # full episodes: to success, or to the step cap
+        assert d["steps"] <= cap  # full episodes: ended by the env (success, wrong cube, step cap)
     chunks = sum(-(-rec.steps // horizon) for rec, _ in in_process)  # a chunk per horizon steps
     deadline = time.monotonic() + 10  # the server's log lines arrive through a pipe
     while _served(trained_server) - before < chunks and time.monotonic() < deadline:
