@@ -325,9 +325,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--server", default=None, help="ws://host:port of a running `plug-vla serve` (policy out of process)")
     s.set_defaults(fn=cmd_eval)
 
+    from plug_vla.demo import DemoConfig  # light: the heavy imports live inside run_demo
+
     s = sub.add_parser("demo", help="README's main job: record expert data in MuJoCo, train, evaluate, report")
     s.add_argument("--out", default="outputs/demo")
-    s.add_argument("--episodes", type=int, default=200, help="expert episodes to record")
+    s.add_argument("--episodes", type=int, default=DemoConfig.episodes,
+                   help="expert episodes to record, each scene once per instruction (default %(default)s)")
     s.add_argument("--eval-episodes", type=int, default=50, help="held-out evaluation episodes per actor")
     s.add_argument("--workers", type=int, default=2)
     s.add_argument("--fresh", action="store_true", help="re-record the dataset even if one exists")

@@ -33,7 +33,9 @@ LABELS = {
 class DemoConfig:
     out: str = "outputs/demo"
     recipe: str = "demo/pick"
-    episodes: int = 200  # dataset episodes
+    # dataset episodes: 150 scenes x both instructions; the waypoint expert's episodes are ~12 steps
+    # (3679 frames), recorded in ~45 s on 2 cores
+    episodes: int = 300
     eval_episodes: int = 50
     workers: int = 2
     overrides: list[str] = field(default_factory=list)

@@ -72,10 +72,11 @@ def run_py(code: str, site: Path | None = None, env: dict[str, str] | None = Non
 
 # -- one generated dataset and one trained demo policy per test session ---------------------------
 
-# The trained demo policy that tests share (server parity, eval, resume). Sized to learn the task
-# well enough for a >= 50% success check while keeping CI under budget; see docs/TESTING.md.
-DEMO_TEST_EPISODES = 120
-DEMO_TEST_STEPS = 700
+# The trained demo policy that tests share (server parity, eval, resume): the README demo's data and
+# training budget, so the >= 50% success check in tests/serve/test_trained_parity.py holds with a
+# wide margin (~9 minutes of a CI run on 2 cores); see docs/TESTING.md and docs/EVAL.md.
+DEMO_TEST_EPISODES = 300  # the demo's recording: 150 scenes x both instructions, ~3700 frames
+DEMO_TEST_STEPS = 1500  # the recipe's own budget (700 steps measured 36% held-out, 1500: 96-98%)
 
 
 def _cache_dir(tmp_path_factory: pytest.TempPathFactory, name: str) -> Path:
@@ -88,25 +89,31 @@ def _cache_dir(tmp_path_factory: pytest.TempPathFactory, name: str) -> Path:
     return tmp_path_factory.mktemp(name) / "d"
 
 
-def _record(root: Path, episodes: int, seed0: int = 0) -> Path:
+def _record(root: Path, episodes: int, seed0: int = 0, paired: bool = False) -> Path:
+    """``paired``: every scene once per instruction, as ``plug-vla demo`` records (a policy has to read
+    the instruction); otherwise the env picks one instruction per scene."""
     from plug_vla.data.record import record_dataset
     from plug_vla.sims.mujoco.env import MujocoPickEnv
 
     if not (root / "meta" / "info.json").exists():
+        seeds = range(seed0, seed0 + 10 * episodes)
+        tasks = None
+        if paired:
+            seeds, tasks = [s for s in seeds for _ in range(2)], [0, 1]
         record_dataset(MujocoPickEnv, root=root, repo_id="local/demo_pick", episodes=episodes,
-                       seeds=range(seed0, seed0 + 10 * episodes), progress=False, overwrite=True)
+                       seeds=seeds, tasks=tasks, progress=False, overwrite=True)
     return root
 
 
 @pytest.fixture(scope="session")
 def tiny_demo_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A few expert episodes of the MuJoCo demo task, written by lerobot's writer."""
-    return _record(_cache_dir(tmp_path_factory, "tiny_demo_dataset"), episodes=6)
+    return _record(_cache_dir(tmp_path_factory, "tiny_demo_dataset"), episodes=8)  # ~85 frames
 
 
 @pytest.fixture(scope="session")
 def demo_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _record(_cache_dir(tmp_path_factory, "demo_dataset"), episodes=DEMO_TEST_EPISODES)
+    return _record(_cache_dir(tmp_path_factory, "demo_dataset"), episodes=DEMO_TEST_EPISODES, paired=True)
 
 
 @pytest.fixture(scope="session")

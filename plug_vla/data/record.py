@@ -72,16 +72,21 @@ class RecordReport:
 
 
 def rollout_expert(env: SimEnv, seed: int, task: int | None = None) -> Episode:
-    """Run the env's expert for one episode and keep every (observation, action) pair."""
+    """Run the env's expert for one episode and keep every (observation, action) pair.
+
+    An expert with a ``perturb(action)`` method gets the executed action from it (noise injection)
+    while the recorded action stays the one it chose.
+    """
     obs = env.reset(seed, task)
     expert = env.expert()
     expert.reset(env)
+    perturb = getattr(expert, "perturb", None)
     frames: list[dict[str, np.ndarray]] = []
     success = False
     for _ in range(env.task.max_steps):
         action = np.asarray(expert.act(env), dtype=np.float32)
         frames.append({**env.dataset_frame(obs), "action": action})
-        obs, info = env.step(action)
+        obs, info = env.step(action if perturb is None else perturb(action))
         success = info.success
         if info.done:
             break

@@ -40,7 +40,7 @@ def test_report(recorded: tuple[Path, RecordReport]) -> None:
     assert rep.episodes_written == 3 and rep.seeds_written == [40, 41, 42] and rep.seeds_failed == []
     assert rep.expert_success_rate == 1.0 and rep.seeds_used == [40, 41, 42]
     assert rep.per_task == {"pick up the red cube": [2, 2], "pick up the blue cube": [1, 1]}
-    assert rep.frames > 3 * 10 and rep.dataset_bytes > 0 and rep.vcodec == "h264"
+    assert rep.frames > 3 * 5 and rep.dataset_bytes > 0 and rep.vcodec == "h264"  # a pick: ~10 steps
     assert "3 episodes" in rep.summary()
 
 

@@ -49,7 +49,7 @@ def fitted(tiny_demo_dataset: Path, tmp_path_factory: pytest.TempPathFactory) ->
     return out, r.stdout
 
 
-def test_fit_writes_a_loadable_tokenizer_and_reports(fitted: tuple[Path, str]) -> None:
+def test_fit_writes_a_loadable_tokenizer_and_reports(fitted: tuple[Path, str], tiny_demo_dataset: Path) -> None:
     out, stdout = fitted
     assert FastTokenizer.exists(out) and (out / "report.json").is_file()
     report = json.loads((out / "report.json").read_text())
@@ -59,7 +59,9 @@ def test_fit_writes_a_loadable_tokenizer_and_reports(fitted: tuple[Path, str]) -
         report["action_dim"],
         300,
     )
-    assert report["chunks"] > 100 and report["clipped_values"] == 0 and report["decoded_valid"] == 1.0
+    assert report["clipped_values"] == 0 and report["decoded_valid"] == 1.0
+    frames = json.loads((tiny_demo_dataset / "meta" / "info.json").read_text())["total_frames"]
+    assert report["chunks"] == frames > 50  # every frame of the dataset starts a chunk
     assert report["max_abs_error"] <= report["error_bound"] == pytest.approx(tok.error_bound())
     assert report["compression_ratio"] > 1.5
     assert f"compression ratio {report['compression_ratio']:.2f}" in stdout

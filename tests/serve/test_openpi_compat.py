@@ -226,7 +226,8 @@ def test_plug_vla_eval_with_server(
     assert (tmp_path / "eval" / "summary.json").exists()
     (ep,) = (tmp_path / "eval" / "episodes").glob("*.json")
     rec = json.loads(ep.read_text())
-    assert rec["success"] or rec["steps"] == MujocoPickConfig().max_steps, rec
+    # a full episode, ended by the env: success, a wrong-cube lift, or the step cap
+    assert 0 < rec["steps"] <= MujocoPickConfig().max_steps, rec
     chunks = -(-rec["steps"] // local_policy.head.horizon)
     deadline = time.monotonic() + 10  # the server's log lines arrive through a pipe
     while sum("req" in line and " ok:" in line for line in serve_process.lines) - before < chunks:

@@ -92,11 +92,6 @@ def test_trained_policy_same_actions_and_outcomes_through_the_server(
         assert rec_r.success == rec_l.success and rec_r.subtasks == rec_l.subtasks
 
 
-@pytest.mark.xfail(
-    reason="issue #2 open: the demo recipe's trained policy reaches ~20% held-out success, below "
-    "the 50% the issue asks of this parity check",
-    strict=False,
-)
 def test_trained_policy_reaches_the_success_bar(in_process: list[tuple[Any, np.ndarray]]) -> None:
     wins = [rec.success for rec, _ in in_process]
     assert np.mean(wins) >= MIN_SUCCESS, f"trained demo policy: {sum(wins)}/{len(wins)} episodes"

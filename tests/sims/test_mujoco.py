@@ -8,7 +8,7 @@ import pytest
 
 from plug_vla.registry import EMBODIMENTS, SIMS
 from plug_vla.sims.mujoco.env import MujocoPickConfig, MujocoPickEnv
-from plug_vla.sims.mujoco.expert import PickExpert
+from plug_vla.sims.mujoco.expert import ExpertStyle, PickExpert
 
 SMALL = MujocoPickConfig(image_size=32, render_size=64)  # success does not depend on image size
 
@@ -53,11 +53,39 @@ def test_registered_and_consistent_with_its_embodiment() -> None:
     env.close()
 
 
+@pytest.mark.parametrize("waypoints", [True, False], ids=["waypoints", "interpolated"])
 @pytest.mark.parametrize("task", [0, 1])
-def test_expert_succeeds_on_every_instruction(env: MujocoPickEnv, task: int) -> None:
+def test_expert_succeeds_on_every_instruction(env: MujocoPickEnv, task: int, waypoints: bool) -> None:
     seeds = range(100, 130)
-    wins = [run(env, s, task)[1].success for s in seeds]
+    wins = [run(env, s, task, PickExpert(waypoints=waypoints))[1].success for s in seeds]
     assert np.mean(wins) >= 0.95, f"{env.tasks()[task].instruction}: {sum(wins)}/{len(wins)}"
+
+
+def test_waypoint_expert_commands_the_named_cube() -> None:
+    """The recorded (default) expert: until the gripper closes, every action's xy is the named
+    cube's xy plus the episode's small grasp offset, from the very first step; the interpolating
+    expert starts from the gripper instead."""
+    env = MujocoPickEnv(SMALL)
+    assert isinstance(env.expert(), PickExpert) and env.expert().waypoints
+    for seed in (3, 4):
+        env.reset(seed)
+        cube = env.object_pos(env.target_index)[:2]
+        ex = env.expert()
+        ex.reset(env)
+        off = ex.style.grasp_offset[:2]
+        first = True
+        while True:
+            a = ex.act(env)
+            if a[3] < 0:
+                break
+            assert np.allclose(a[:2], cube + off, atol=1e-6)
+            if first:
+                smooth = PickExpert(waypoints=False)
+                smooth.reset(env)
+                assert np.linalg.norm(smooth.act(env)[:2] - env.eef_pos()[:2]) <= smooth.style.travel_speed + 1e-6
+                first = False
+            env.step(a)
+    env.close()
 
 
 def test_tasks_are_distinct_and_chosen_per_seed(env: MujocoPickEnv) -> None:
@@ -163,3 +191,32 @@ def test_three_cube_variant() -> None:
     env.close()
     with pytest.raises(ValueError, match="n_objects"):
         MujocoPickEnv(MujocoPickConfig(n_objects=4))
+
+
+def test_recording_noise_perturbs_the_path_not_the_labels() -> None:
+    """DART: the expert's ``perturb`` moves the executed target while the recorded action stays the
+    clean waypoint; the noisy expert still succeeds, and it lifts as soon as its fingers have closed."""
+    from plug_vla.data.record import rollout_expert
+
+    clean_env = MujocoPickEnv(MujocoPickConfig(image_size=32, render_size=64, expert_noise=0.0))
+    noisy_env = MujocoPickEnv(MujocoPickConfig(image_size=32, render_size=64, expert_noise=0.02))
+    for seed in (5, 6, 7):
+        clean, noisy = rollout_expert(clean_env, seed), rollout_expert(noisy_env, seed)
+        assert clean.success and noisy.success
+        noisy_env.reset(seed)
+        cube = noisy_env.object_pos(noisy_env.target_index)[:2]
+        off = ExpertStyle.sample(seed).grasp_offset[:2]
+        acts = np.array([f["action"] for f in noisy.frames])
+        states = np.array([f["observation.state"] for f in noisy.frames])
+        before_close = acts[:, 3] > 0
+        spread = acts[before_close, :2] - acts[before_close, :2][0]
+        assert np.abs(spread).max() < 1e-6  # one clean waypoint xy until the fingers close
+        assert np.allclose(acts[0, :2], cube + off, atol=1e-6)
+        clean_path = np.array([f["observation.state"][:3] for f in clean.frames])
+        n = min(len(clean_path), len(states))
+        assert np.abs(clean_path[:n] - states[:n, :3]).max() > 0.005  # the executed path differs
+        # lift rule: the first frame whose fingers read closed is labelled with a lift target
+        closed = np.flatnonzero(states[:, 3] < 0.75 * noisy_env.finger_open_width)
+        assert closed.size and acts[closed[0], 2] > acts[closed[0] - 1, 2] + 0.01
+    clean_env.close()
+    noisy_env.close()

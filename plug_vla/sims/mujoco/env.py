@@ -62,6 +62,13 @@ class MujocoPickConfig:
     ik_iterations: int = 12
     ik_damping: float = 0.02
     task_rule: str = "seed_mod"  # reset(seed) without a task: "seed_mod" (seed % n_tasks) or "hash"
+    # The scripted expert (``expert()``, what ``plug-vla demo`` records) commands each phase's
+    # waypoint (above the cube, the grasp point, the lift point) and lets ``max_target_step`` pace
+    # the motion, so every recorded action names where the cube is. False: it interpolates its
+    # own smooth path (1-2 cm per step), and actions carry the cube only as a direction of travel.
+    expert_waypoints: bool = True
+    # DART noise (metres, std) the recording expert adds to the executed target (labels stay clean)
+    expert_noise: float = 0.03
 
 
 class MujocoPickEnv(SimEnv):
@@ -151,6 +158,11 @@ class MujocoPickEnv(SimEnv):
     def cube_half(self) -> float:
         """Half the cube edge (metres); cube centres rest this high above the table."""
         return self._cube_half
+
+    @property
+    def finger_open_width(self) -> float:
+        """``gripper_opening()`` with both fingers fully open."""
+        return 2.0 * self._finger_open
 
     def gripper_opening(self) -> float:
         return float(self.data.qpos[self._finger_qadr].sum())
@@ -320,7 +332,7 @@ class MujocoPickEnv(SimEnv):
         return self._render("video", "front")
 
     def expert(self) -> PickExpert:
-        return PickExpert()
+        return PickExpert(waypoints=self.config.expert_waypoints, noise=self.config.expert_noise)
 
     def lerobot_features(self) -> dict[str, dict[str, Any]]:
         s = self.config.image_size

@@ -43,6 +43,15 @@ class ExpertStyle:
         )
 
 
+CLOSED_FRACTION = 0.75  # finger opening below this fraction of fully open counts as closed
+# Waypoint mode switches phase at fixed, generous radii: near a waypoint every recorded label already
+# names the next one. (A tight, per-episode tolerance leaves frames at the waypoint still labelled
+# with it; a regression policy there learns "stay", a fixed point it never leaves. Measured: a policy
+# hovering at the pre-grasp point for the whole episode.)
+TRAVEL_DONE = 0.03  # metres from the pre-grasp point
+DESCEND_DONE = 0.012  # metres from the grasp point
+
+
 class PickExpert:
     """Privileged pick policy: ``reset(env)`` after ``env.reset``, then ``act(env)`` every step.
 
@@ -52,8 +61,16 @@ class PickExpert:
 
     PHASES = ("travel", "descend", "close", "lift", "hold")
 
-    def __init__(self, target: int | None = None) -> None:
+    def __init__(self, target: int | None = None, waypoints: bool = False, noise: float = 0.0) -> None:
         self.target = target
+        self.waypoints = waypoints
+        # DART-style noise injection (Laskey et al. 2017): ``perturb`` adds this much Gaussian noise
+        # (metres, std) to the executed target while travelling (not while descending: there it
+        # would keep the gripper from settling and record "wait" labels at the grasp point);
+        # the recorded action stays the clean one, so the data shows how to recover from off-path
+        # states instead of only the expert's own path.
+        self.noise = noise
+        self._rng = np.random.default_rng(0)
         self.style: ExpertStyle | None = None
         self.phase = "travel"
         self._cmd = np.zeros(3)
@@ -62,12 +79,16 @@ class PickExpert:
 
     def reset(self, env: MujocoPickEnv) -> None:
         self.style = ExpertStyle.sample(env.seed)
+        self._rng = np.random.default_rng([int(env.seed), 2])
         self.phase = "travel"
         self._cmd = env.eef_pos()
         self._wait = 0
 
     def _approach(self, goal: np.ndarray, speed: float) -> float:
         """Move the commanded point toward ``goal`` by at most ``speed``; returns the remaining distance."""
+        if self.waypoints:  # command the phase's waypoint itself; the env rate-limits the motion
+            self._cmd = goal.copy()
+            return 0.0
         delta = goal - self._cmd
         dist = float(np.linalg.norm(delta))
         self._cmd = goal.copy() if dist <= speed else self._cmd + delta * (speed / dist)
@@ -84,17 +105,22 @@ class PickExpert:
             goal = cube + st.grasp_offset
             goal[2] = cube[2] + st.pregrasp_height
             left = self._approach(goal, st.travel_speed)
-            if left == 0.0 and np.linalg.norm(eef - goal) < 2.0 * st.settle_tol:
+            if left == 0.0 and np.linalg.norm(eef - goal) < (TRAVEL_DONE if self.waypoints else 2.0 * st.settle_tol):
                 self.phase = "descend"
         elif self.phase == "descend":
             goal = cube + st.grasp_offset
             left = self._approach(goal, st.descend_speed)
-            if left == 0.0 and np.linalg.norm(eef - goal) < st.settle_tol:
+            if left == 0.0 and np.linalg.norm(eef - goal) < (DESCEND_DONE if self.waypoints else st.settle_tol):
                 self.phase, self._wait = "close", 0
         elif self.phase == "close":
             grip = -1.0
             self._wait += 1
-            if self._wait >= st.close_steps:
+            if self.waypoints:
+                # lift once the fingers have closed on the cube: a rule the policy can read off the
+                # finger opening in its state, where a step count since closing is not observable
+                if self._wait > 1 and env.gripper_opening() < CLOSED_FRACTION * env.finger_open_width:
+                    self.phase = "lift"
+            elif self._wait >= st.close_steps:
                 self.phase = "lift"
         if self.phase in ("lift", "hold"):
             grip = -1.0
@@ -103,3 +129,12 @@ class PickExpert:
             if self._approach(goal, st.lift_speed) == 0.0:
                 self.phase = "hold"
         return np.array([*self._cmd, grip], dtype=np.float32)
+
+    def perturb(self, action: np.ndarray) -> np.ndarray:
+        """The action to execute for the recorded ``action`` (the same one when ``noise`` is 0)."""
+        scale = self.noise if self.phase == "travel" else 0.0
+        if scale <= 0.0:
+            return action
+        out = np.array(action, dtype=np.float32, copy=True)
+        out[:3] += self._rng.normal(0.0, scale, 3).astype(np.float32)
+        return out
