@@ -1,7 +1,10 @@
-"""Scripted expert for ``MujocoPickEnv``: reads the true cube pose and emits smooth EEF targets.
+"""Scripted expert for ``MujocoPickEnv``: reads the true cube pose and emits EEF targets.
 
-Phases: travel above the named cube, descend, close, lift and hold. Speeds, heights and small
-offsets are drawn from the episode seed, so recorded demonstrations vary while staying reproducible.
+Phases: travel above the named cube, descend, close, lift and hold. Heights and small offsets are
+drawn from the episode seed, so recorded demonstrations vary while staying reproducible. Two ways
+to emit targets: ``waypoints=True`` (what ``env.expert()`` records by default) commands each phase's
+waypoint and lets the env's rate limit pace the arm, so every label names where the cube is;
+``waypoints=False`` interpolates a smooth path at per-seed speeds. docs/EVAL.md has why.
 """
 
 from __future__ import annotations
