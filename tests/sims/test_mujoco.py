@@ -53,11 +53,23 @@ def test_registered_and_consistent_with_its_embodiment() -> None:
     env.close()
 
 
-@pytest.mark.parametrize("waypoints", [True, False], ids=["waypoints", "interpolated"])
+@pytest.mark.parametrize("mode", ["recorded", "interpolated"])
 @pytest.mark.parametrize("task", [0, 1])
-def test_expert_succeeds_on_every_instruction(env: MujocoPickEnv, task: int, waypoints: bool) -> None:
+def test_expert_succeeds_on_every_instruction(env: MujocoPickEnv, task: int, mode: str) -> None:
+    """``recorded``: ``env.expert()`` as the demo records it (waypoints + DART noise on the executed
+    target); ``interpolated``: the smooth-path expert."""
     seeds = range(100, 130)
-    wins = [run(env, s, task, PickExpert(waypoints=waypoints))[1].success for s in seeds]
+    wins = []
+    for s in seeds:
+        ex = env.expert() if mode == "recorded" else PickExpert(waypoints=False)
+        env.reset(s, task)
+        ex.reset(env)
+        info = None
+        for _ in range(env.task.max_steps):
+            _, info = env.step(ex.perturb(ex.act(env)))
+            if info.done:
+                break
+        wins.append(info.success)
     assert np.mean(wins) >= 0.95, f"{env.tasks()[task].instruction}: {sum(wins)}/{len(wins)}"
 
 
@@ -73,10 +85,11 @@ def test_waypoint_expert_commands_the_named_cube() -> None:
         ex = env.expert()
         ex.reset(env)
         off = ex.style.grasp_offset[:2]
-        first = True
-        while True:
+        first, closed = True, False
+        for _ in range(env.task.max_steps):
             a = ex.act(env)
             if a[3] < 0:
+                closed = True
                 break
             assert np.allclose(a[:2], cube + off, atol=1e-6)
             if first:
@@ -85,6 +98,7 @@ def test_waypoint_expert_commands_the_named_cube() -> None:
                 assert np.linalg.norm(smooth.act(env)[:2] - env.eef_pos()[:2]) <= smooth.style.travel_speed + 1e-6
                 first = False
             env.step(a)
+        assert closed, f"seed {seed}: the expert never closed the gripper"
     env.close()
 
 
@@ -199,7 +213,7 @@ def test_recording_noise_perturbs_the_path_not_the_labels() -> None:
     from plug_vla.data.record import rollout_expert
 
     clean_env = MujocoPickEnv(MujocoPickConfig(image_size=32, render_size=64, expert_noise=0.0))
-    noisy_env = MujocoPickEnv(MujocoPickConfig(image_size=32, render_size=64, expert_noise=0.02))
+    noisy_env = MujocoPickEnv(MujocoPickConfig(image_size=32, render_size=64))  # the recorded default
     for seed in (5, 6, 7):
         clean, noisy = rollout_expert(clean_env, seed), rollout_expert(noisy_env, seed)
         assert clean.success and noisy.success
