@@ -43,7 +43,13 @@ def main() -> int:
     ap.add_argument("--tiny", action="store_true", help="tiny architecture on the CPU (CI)")
     ap.add_argument("--warmup", type=int, default=None)
     ap.add_argument("--iters", type=int, default=None)
-    ap.add_argument("--variants", default="eager,graph,compile_graph,compile,policy")
+    ap.add_argument(
+        "--variants",
+        default="eager,graph,compile_graph,compile,stage_graph,policy",
+        help="policy (VLAPolicy.predict_action), eager (engine), graph (+ one CUDA graph per chunk), compile "
+        "(each layer function compiled), compile_graph (both), stage (each stage compiled as one graph: "
+        "compile_scope='stage'; eager on the CPU), stage_graph (stage + CUDA graph)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     tiny = args.tiny
@@ -56,7 +62,7 @@ def main() -> int:
     low = torch.bfloat16 if dev.type == "cuda" else torch.float32
     lowname = "bf16" if low == torch.bfloat16 else "fp32"
     if dev.type != "cuda":
-        variants = [v for v in variants if v in ("policy", "eager")]
+        variants = [v for v in variants if v in ("policy", "eager", "stage")]
     torch.backends.cuda.matmul.allow_tf32 = False
     torch.backends.cudnn.allow_tf32 = False
     res: dict[str, Any] = {"meta": C.versions(), "config": {}, "parity": {}, "runs": []}
@@ -161,7 +167,26 @@ def main() -> int:
         )
 
     n_final = iters if tiny else max(iters, 200)
-    ec, compile_s = None, 0.0
+    ec, compile_s, es, stage_s = None, 0.0, None, 0.0
+
+    def graphed(engine: Any, name: str, **extra: Any) -> None:
+        """Capture the chunk, time replays, split it by stage, re-check parity on the final path."""
+        t = time.perf_counter()
+        engine.capture()
+        cap = time.perf_counter() - t
+        host, ev = C.time_calls(call(engine), warm, n_final)
+        split = graph_split(engine, max(20, iters // 2))
+        chk = [
+            C.rel(
+                engine.predict(
+                    C.engine_images(engine, xs[i]), xs[i]["state"], xs[i]["task"], noise=noises[i]
+                ),
+                ref[i],
+            )
+            for i in range(2)
+        ]
+        record(name, host, ev, capture_s=cap, **extra, **split, final_bf16_vs_lerobot_fp32=max(chk))
+
     for v in variants:
         if C.time_left() < 90:
             log(f"!! skipping {v}: {C.time_left():.0f} s left before the call's deadline")
@@ -191,22 +216,21 @@ def main() -> int:
                     ec.graph = graph
                     record("ours_engine_compile", host, ev, compile_s=compile_s)
                     continue
-                t = time.perf_counter()
-                ec.capture()
-                cap = time.perf_counter() - t
-                host, ev = C.time_calls(call(ec), warm, n_final)
-                split = graph_split(ec, max(20, iters // 2))
-                chk = [
-                    C.rel(
-                        ec.predict(
-                            C.engine_images(ec, xs[i]), xs[i]["state"], xs[i]["task"], noise=noises[i]
-                        ),
-                        ref[i],
-                    )
-                    for i in range(2)
-                ]
-                record("ours_engine_compile_graph", host, ev, capture_s=cap, **split,
-                       final_bf16_vs_lerobot_fp32=max(chk))  # fmt: skip
+                graphed(ec, "ours_engine_compile_graph", compile_s=compile_s)
+            elif v in ("stage", "stage_graph"):
+                if es is None:
+                    t = time.perf_counter()
+                    es = SmolVLAEngine(ours, dtype=low, compile=dev.type == "cuda", compile_scope="stage")
+                    call(es)(0)
+                    stage_s = time.perf_counter() - t
+                    log(f"stage-compiled in {stage_s:.1f} s")
+                if v == "stage":  # no CUDA graph (set aside if one was captured)
+                    graph, es.graph = es.graph, None
+                    host, ev = C.time_calls(call(es), warm, iters)
+                    es.graph = graph
+                    record("ours_engine_stage", host, ev, compile_s=stage_s)
+                else:
+                    graphed(es, "ours_engine_stage_graph", compile_s=stage_s)
         except Exception as e:  # noqa: BLE001
             log(f"!! variant {v} failed: {e!r}")
             res["runs"].append({"name": v, "error": repr(e), "tb": traceback.format_exc()[-3000:]})

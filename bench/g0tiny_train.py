@@ -105,12 +105,28 @@ def set_trainable_lerobot(policy: Any, mode: str) -> int:
     return sum(p.numel() for p in policy.parameters() if p.requires_grad)
 
 
-def adamw(params: list[torch.Tensor], cfg: Any, fused: bool) -> torch.optim.Optimizer:
+def adamw(
+    params: list[torch.Tensor], cfg: Any, fused: bool, capturable: bool = False
+) -> torch.optim.Optimizer:
     kw = {"lr": cfg.optimizer_lr, "betas": cfg.optimizer_betas, "eps": cfg.optimizer_eps,
           "weight_decay": cfg.optimizer_weight_decay}  # fmt: skip
     if fused:
         kw["fused"] = True
+    if capturable:
+        kw["capturable"] = True
     return torch.optim.AdamW(params, **kw)
+
+
+def parse_ours(spec: str) -> list[tuple[str, list[str], str]]:
+    """``--ours`` items ``graph|eager:part+part[@scope]`` separated by ';' -> (kind, parts, scope)."""
+    out = []
+    for item in filter(None, (x.strip() for x in spec.split(";"))):
+        kind, _, rest = item.partition(":")
+        parts, _, scope = rest.partition("@")
+        if kind not in ("eager", "graph") or (scope or "layer") not in ("layer", "stage"):
+            raise SystemExit(f"--ours: bad item {item!r} (want eager|graph:part+part[@layer|stage])")
+        out.append((kind, [x for x in parts.split("+") if x], scope or "layer"))
+    return out
 
 
 def main() -> int:
@@ -121,6 +137,16 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=None)
     ap.add_argument("--iters", type=int, default=None)
     ap.add_argument("--compile", default="vision,llm", help="engine parts to torch.compile ('' for none)")
+    ap.add_argument(
+        "--ours",
+        default=None,
+        help="our variants, ';'-separated 'eager|graph:part+part[@layer|stage]' (graph: the whole step as "
+        "one CUDA graph, plug_vla.accel.graphed; parts compiled); default 'eager:<--compile>'",
+    )
+    ap.add_argument("--ours-batches", default=None, help="our batch sizes (default: --batches)")
+    ap.add_argument(
+        "--full-batches", default=None, help="batch sizes of the full fine-tune (default: --batches)"
+    )
     ap.add_argument("--no-baseline-full", action="store_true", help="skip lerobot's full fine-tune rows")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -133,6 +159,11 @@ def main() -> int:
     warm = args.warmup if args.warmup is not None else (1 if tiny else 5)
     iters = args.iters if args.iters is not None else (2 if tiny else 20)
     parts = [p for p in args.compile.split(",") if p] if cuda else []
+    ours_spec = parse_ours(args.ours or f"eager:{'+'.join(parts)}")
+    if not cuda:  # the CPU check runs every variant's code path eagerly, nothing compiled
+        ours_spec = [(k, [], sc) for k, _, sc in ours_spec]
+    ours_batches = [int(b) for b in args.ours_batches.split(",")] if args.ours_batches else batches
+    full_batches = [int(b) for b in args.full_batches.split(",")] if args.full_batches else batches
     out = C.out_dir(args.out)
     res: dict[str, Any] = {"meta": C.versions(), "runs": []}
     res["meta"].update(device=str(dev), tiny=tiny, dtype=str(dt), warmup=warm, iters=iters, compile=parts)
@@ -151,7 +182,7 @@ def main() -> int:
     lr.to(dev)
     C.cast_like_anchor(lr, dt)
     ours.to(dev, dt)
-    engine = SmolVLAEngine(ours, dtype=dt, compile=parts)
+    engine = SmolVLAEngine(ours, dtype=dt)
     c = C.counts(engine)
     ceil = C.ceilings()
     peaks = {"989": C.H100_DENSE_BF16, "798": C.H100_MEASURED_BF16}
@@ -237,30 +268,48 @@ def main() -> int:
 
     # -- ours ------------------------------------------------------------------------------------
     rng = np.random.default_rng(5)
-    for mode in modes:
-        trainable = set_trainable_ours(ours, mode)
-        ours.train()
-        for b in batches:
-            if C.time_left() < 60:
-                log(f"!! skipping ours {mode} B={b}: {C.time_left():.0f} s left before the call's deadline")
-                res["runs"].append({"name": "ours", "mode": mode, "batch": b, "error": "skipped: deadline"})
-                continue
-            try:
-                peak_reset()
-                r = steps_ours(engine, ours, lcfg, mode, b, img, dev, rng, warm, iters)
-                row("ours", mode, b, r.pop("ms"), peak(), trainable, **r)
-                ld = loader_rate(b, img)
-                res["runs"][-1]["loader"] = ld
-                log(f"   loader (CPU gather, uint8 cache): {ld['samples_per_s']:.0f} samples/s vs training "
-                    f"{res['runs'][-1]['samples_per_s']:.0f} samples/s")  # fmt: skip
-            except Exception as e:  # noqa: BLE001
-                log(f"!! ours {mode} B={b} failed: {e!r}")
-                traceback.print_exc()
-                res["runs"].append({"name": "ours", "mode": mode, "batch": b, "error": repr(e)})
-                save()
-            ours.zero_grad(set_to_none=True)
-            if cuda:
-                torch.cuda.empty_cache()
+    for kind, vparts, scope in ours_spec:
+        name = (
+            f"ours_{kind}"
+            + (f"[{'+'.join(vparts)}]" if vparts else "")
+            + ("@stage" if scope == "stage" else "")
+        )
+        try:
+            torch._dynamo.reset()
+            eng = SmolVLAEngine(ours, dtype=dt, compile=vparts, compile_scope=scope)
+        except Exception as e:  # noqa: BLE001
+            log(f"!! {name}: engine failed: {e!r}")
+            res["runs"].append({"name": name, "mode": "-", "batch": 0, "error": repr(e)})
+            continue
+        for mode in modes:
+            trainable = set_trainable_ours(ours, mode)
+            ours.train()
+            for b in full_batches if mode == "full" else ours_batches:
+                if C.time_left() < 60:
+                    log(
+                        f"!! skipping {name} {mode} B={b}: {C.time_left():.0f} s left before the call's deadline"
+                    )
+                    res["runs"].append({"name": name, "mode": mode, "batch": b, "error": "skipped: deadline"})
+                    continue
+                try:
+                    peak_reset()
+                    r = steps_ours(
+                        eng, ours, lcfg, mode, b, img, dev, rng, warm, iters, graph=kind == "graph"
+                    )
+                    row(name, mode, b, r.pop("ms"), peak(), trainable, **r)
+                    ld = loader_rate(b, img)
+                    res["runs"][-1]["loader"] = ld
+                    log(f"   loader (CPU gather, uint8 cache): {ld['samples_per_s']:.0f} samples/s vs training "
+                        f"{res['runs'][-1]['samples_per_s']:.0f} samples/s")  # fmt: skip
+                except Exception as e:  # noqa: BLE001
+                    log(f"!! {name} {mode} B={b} failed: {e!r}")
+                    traceback.print_exc()
+                    res["runs"].append({"name": name, "mode": mode, "batch": b, "error": repr(e)})
+                    save()
+                ours.zero_grad(set_to_none=True)
+                if cuda:
+                    torch.cuda.empty_cache()
+        del eng
 
     # -- summary ---------------------------------------------------------------------------------
     log(
@@ -273,14 +322,14 @@ def main() -> int:
     }
     for r in res["runs"]:
         if "samples_per_s" not in r:
-            log(f"{r['name']:8s} {r['mode']:6s} B={r['batch']:2d} ERROR {r.get('error')}")
+            log(f"{r['name']:24s} {r['mode']:6s} B={r['batch']:2d} ERROR {r.get('error')}")
             continue
         ratio = (
             r["samples_per_s"] / base[(r["mode"], r["batch"])]
             if (r["mode"], r["batch"]) in base
             else float("nan")
         )
-        log(f"{r['name']:8s} {r['mode']:6s} B={r['batch']:2d} step {r['step_ms']['p50']:7.1f} ms {r['samples_per_s']:7.1f} "
+        log(f"{r['name']:24s} {r['mode']:6s} B={r['batch']:2d} step {r['step_ms']['p50']:7.1f} ms {r['samples_per_s']:7.1f} "
             f"samples/s x{ratio:4.2f}  MFU {r['mfu_989']:.1%} (989) {r['mfu_798']:.1%} (798)  peak {r['peak_MiB']:.0f} MiB"
             + (f"  data wait {r['data_wait_fraction']:.1%}" if "data_wait_fraction" in r else ""))  # fmt: skip
     return 0
@@ -308,16 +357,30 @@ def steps_lerobot(
 
 def steps_ours(
     engine: Any, ours: Any, lcfg: Any, mode: str, b: int, img: int, dev: torch.device, rng: np.random.Generator,
-    warm: int, iters: int,
+    warm: int, iters: int, graph: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
     """Our step fed from pinned host batches (next batch copied on a side stream during this step),
-    then the same steps from one device-resident batch (the difference is the data wait)."""
+    then the same steps from one device-resident batch (the difference is the data wait). The flow
+    noise and time are drawn before the step (outside a captured graph); ``graph``: the step
+    (forward, backward, clip, AdamW) replays as one CUDA graph (``GraphedTrainStep``)."""
+    from plug_vla.accel.graphed import GraphedTrainStep
+    from plug_vla.heads.blocks import beta_sample
+
     cuda = dev.type == "cuda"
     stream = torch.cuda.Stream() if cuda else None
     trained = [p for p in ours.parameters() if p.requires_grad]
-    opt = adamw(trained, lcfg, fused=cuda)
+    opt = adamw(trained, lcfg, fused=cuda, capturable=graph and cuda)
     host = [host_batch(engine, b, img, rng, cuda) for _ in range(3)]
     resident = {k: v.to(dev) for k, v in host[0].items()}
+    hc = engine.head.config
+
+    def loss_fn(d: dict[str, torch.Tensor]) -> torch.Tensor:
+        return engine.loss(d["images"], d["cmask"], d["ids"], d["tmask"], d["state"], d["actions"], d["is_pad"],
+                           full=mode == "full", noise=d["noise"], time=d["time"])  # fmt: skip
+
+    step = GraphedTrainStep(
+        loss_fn, trained, opt, clip_norm=lcfg.optimizer_grad_clip_norm, enabled=graph and cuda
+    )
 
     def fetch(k: int) -> tuple[dict[str, torch.Tensor], Any]:
         if stream is None:
@@ -329,13 +392,9 @@ def steps_ours(
         return d, ev
 
     def train_step(d: dict[str, torch.Tensor]) -> None:
-        loss = engine.loss(d["images"], d["cmask"], d["ids"], d["tmask"], d["state"], d["actions"], d["is_pad"],
-                           full=mode == "full")  # fmt: skip
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(trained, lcfg.optimizer_grad_clip_norm)
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        float(loss.detach())
+        noise = torch.randn(b, engine.horizon, engine.a_dim, device=dev)
+        t = beta_sample((b,), hc.time_alpha, hc.time_beta, dev) * (1.0 - hc.time_min) + hc.time_min
+        float(step({**d, "noise": noise, "time": t}))
 
     nxt = [fetch(0)]
 
@@ -349,7 +408,7 @@ def steps_ours(
         train_step(d)
 
     t = time.perf_counter()
-    fed(-1)  # compiles (the first call of each shape)
+    fed(-1)  # compiles (the first call of each shape) and, with ``graph``, captures
     first_s = time.perf_counter() - t
     ms, _ = C.time_calls(fed, warm, iters)
     ms_res, _ = C.time_calls(lambda i: train_step(resident), 1, max(iters // 2, 2))

@@ -7,7 +7,8 @@ Device command (one call on an H100, about 6-8 minutes; run(..., carry=[".whl"],
 (transformers 5.5.4 / tokenizers 0.22.2 are the versions CI runs; if the wheels fail to import the
 device's own transformers is used, and the log says which.) Fall-backs: ``--plan`` picks the
 (case:variant) items, e.g. ``--plan a:eager,b:eager,c2b:eager`` drops every CUDA-graph and compile
-variant; ``--build cuda`` builds on the GPU instead of meta + ``to_empty``. CPU check of the same
+variant; ``--build cuda`` builds on the GPU instead of meta + ``to_empty``; ``--profile a:static-graph``
+writes torch.profiler tables (ops by host and by device time) and a gzipped chrome trace per item. CPU check of the same
 code at tiny size: ``.venv/bin/python bench/infer_8b.py --tiny``.
 
 What one timed call is: ``VLAPolicy.predict_action(raw_obs, instruction)``, i.e. host uint8 HWC
@@ -30,8 +31,12 @@ predict, GR00T's velocity; replayed per call / per step); ``compile``: the same 
 ``torch.compile(mode="reduce-overhead")``; ``compile-lm``: ``graph`` plus every LM decoder layer
 through ``torch.compile`` (regional compilation: one graph reused by all layers), with the LM's
 attention switched from our K/V recorder back to plain SDPA, which is allowed for heads that do not
-read layer K/V (the recorder's ``ContextVar.get`` is a dynamo graph break in every layer). A
-variant that fails is reported and skipped; compile items are aborted after ``--item-timeout-s``
+read layer K/V (the recorder's ``ContextVar.get`` is a dynamo graph break in every layer);
+``static``: eager, through the backbone's static-shape path (``Qwen3VLBackbone.encode_static``:
+instruction-only inputs cached, the vision tower's per-image attention as one batched SDPA instead
+of a ``tolist`` split per block, index writes instead of boolean masks: no host sync in the tower
+or the LLM); ``static-graph``: ``graph`` plus that path's vision tower and LLM prefix each replayed
+as one CUDA graph (heads that read layer K/V excluded). A variant that fails is reported and skipped; compile items are aborted after ``--item-timeout-s``
 and not started when they could run past ``--budget-s``.
 
 Floors: weight bytes read per chunk / 3.35 TB/s (H100 SXM HBM3) and FLOPs (counted by
@@ -77,6 +82,7 @@ from plug_vla.heads.gr00t import CategoryLinear, Gr00tHead  # noqa: E402
 from plug_vla.heads.oft import OFTHead  # noqa: E402
 from plug_vla.policy import VLAPolicy  # noqa: E402
 
+SYNC_COUNTED = ("static", "static-graph")  # host syncs counted for these too (eager always)
 COMPILE: dict[str, Any] = {"backend": "inductor", "lm_mode": "default"}  # set from the command line
 HBM_BW = 3.35e12  # bytes/s, H100 SXM5 HBM3 (datasheet)
 BF16_PEAK = 989e12  # FLOP/s, H100 SXM5 dense bf16 (datasheet)
@@ -312,7 +318,7 @@ def wrap_head(head: nn.Module, variant: str, device: torch.device) -> Callable[[
     """Route the head's inner network through a CUDA graph or torch.compile; returns the undo."""
     if variant == "eager":
         return lambda: None
-    if variant in ("graph", "compile-lm"):
+    if variant in ("graph", "compile-lm", "static-graph"):
         wrap: Callable[[Callable[..., Any]], Callable[..., Any]] = lambda f: GraphedCall(  # noqa: E731
             f, capture=device.type == "cuda"
         )
@@ -332,6 +338,31 @@ def wrap_head(head: nn.Module, variant: str, device: torch.device) -> Callable[[
         head.velocity = wrap(head.velocity)  # type: ignore[method-assign]
         return lambda: head.__dict__.pop("velocity", None)
     raise ValueError(f"no {variant} variant for {type(head).__name__}")
+
+
+def static_prefix(
+    bb: Qwen3VLBackbone, head: nn.Module, graphs: bool, device: torch.device
+) -> Callable[[], None]:
+    """Route ``encode`` through the backbone's static-shape path (cached instruction-only inputs,
+    sync-free vision tower with batched per-image attention, index writes instead of boolean masks);
+    ``graphs``: its vision tower and LLM prefix each replayed as one CUDA graph (plain calls of the
+    same static-buffer plumbing on a CPU). Returns the undo."""
+    if not bb.static_applies():
+        raise ValueError("the static prefix path does not apply to this backbone configuration")
+    if graphs and head.wants_layer_kv:
+        raise ValueError("static-graph: the recorded layer K/V would be capture-time buffers")
+    bb.static_prefix = True
+    if graphs:
+        cap = device.type == "cuda"
+        bb.vision_static = GraphedCall(bb.vision_static, capture=cap)  # type: ignore[method-assign]
+        bb.lm_static = GraphedCall(bb.lm_static, capture=cap)  # type: ignore[method-assign]
+
+    def undo() -> None:
+        bb.static_prefix = False
+        bb.__dict__.pop("vision_static", None)
+        bb.__dict__.pop("lm_static", None)
+
+    return undo
 
 
 def compile_lm(bb: Qwen3VLBackbone, head: nn.Module) -> Callable[[], None]:
@@ -374,12 +405,24 @@ class Probe:
         self.cuda = device.type == "cuda"
         self.policy = policy
         self.marks: dict[str, Any] = {}
-        vis = policy.backbone.vlm.model.visual
+        bb = policy.backbone
+        vis = bb.vlm.model.visual
         self.handles = [
             vis.register_forward_pre_hook(lambda m, a: self.mark("vision0")),
             vis.register_forward_hook(lambda m, a, o: self.mark("vision1")),
         ]
         encode, sample = policy.backbone.encode, policy.head.sample
+        # the static path calls ``vision_static`` (maybe a graph replay) instead of the tower's forward
+        self._vision_static = bb.__dict__.get("vision_static")
+        vision_static = bb.vision_static
+
+        def vision_probe(*a: Any, **kw: Any) -> Any:
+            self.mark("vision0")
+            out = vision_static(*a, **kw)
+            self.mark("vision1")
+            return out
+
+        bb.vision_static = vision_probe  # type: ignore[method-assign]
 
         def encode_probe(obs: Observation, **kw: Any) -> Features:
             out = encode(obs, **kw)
@@ -423,7 +466,12 @@ class Probe:
     def remove(self) -> None:
         for h in self.handles:
             h.remove()
-        self.policy.backbone.__dict__.pop("encode", None)
+        bb = self.policy.backbone
+        bb.__dict__.pop("encode", None)
+        if self._vision_static is None:
+            bb.__dict__.pop("vision_static", None)
+        else:
+            bb.vision_static = self._vision_static  # type: ignore[method-assign]
         self.policy.head.__dict__.pop("sample", None)
 
 
@@ -457,24 +505,94 @@ def count_syncs(fn: Callable[[], Any]) -> dict[str, Any]:
     torch.cuda.synchronize()
     if not hasattr(torch.cuda, "set_sync_debug_mode"):
         return {"count": -1, "sites": {}}
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        warnings.showwarning = show
-        torch.cuda.set_sync_debug_mode("warn")
-        try:
-            fn()
-        finally:
-            torch.cuda.set_sync_debug_mode("default")
-            warnings.showwarning = old
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            warnings.showwarning = show
+            torch.cuda.set_sync_debug_mode("warn")
+            try:
+                fn()
+            finally:
+                torch.cuda.set_sync_debug_mode("default")
+                warnings.showwarning = old
+    except Exception as e:  # noqa: BLE001 - a counter problem must not cost the item its timings
+        return {"count": -1, "sites": {}, "error": f"{type(e).__name__}: {str(e)[:200]}"}
     return {"count": sum(sites.values()), "sites": dict(sites.most_common(12))}
 
 
+def gqa_sdpa_flop(
+    query_shape: tuple[int, ...],
+    key_shape: tuple[int, ...],
+    value_shape: tuple[int, ...],
+    *args: Any,
+    **kw: Any,
+) -> int:
+    """FLOPs of one attention forward, (B, H, S, D) layout, heads taken from the query.
+
+    torch's own formula asserts that query, key and value have the same head count, which grouped-
+    query attention (``enable_gqa``: 32 query and 8 K/V heads in Qwen3-VL-8B's LLM) breaks; each
+    query head still does a full ``S_q x S_k`` product against its (shared) K/V head."""
+    b, h, s_q, d_q = query_shape
+    s_k, d_v = key_shape[-2], value_shape[-1]
+    return 2 * b * h * s_q * s_k * d_q + 2 * b * h * s_q * s_k * d_v
+
+
+def sdpa_flop_mapping() -> dict[Any, Callable[..., int]]:
+    """FlopCounterMode ``custom_mapping``: every forward SDPA kernel counted with ``gqa_sdpa_flop``
+    (CUDA: flash / efficient / cudnn; CPU: flash_for_cpu, which torch does not count at all)."""
+    aten = torch.ops.aten
+    names = (
+        "_scaled_dot_product_flash_attention",
+        "_scaled_dot_product_efficient_attention",
+        "_scaled_dot_product_cudnn_attention",
+        "_scaled_dot_product_flash_attention_for_cpu",
+    )
+    return {getattr(aten, n): gqa_sdpa_flop for n in names if hasattr(aten, n)}
+
+
 def count_flops(fn: Callable[[], Any]) -> float:
+    """FLOPs of one call (``torch.utils.flop_counter``, GQA-aware attention); nan if counting fails,
+    so a counter problem never costs an item its timings."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    with FlopCounterMode(display=False) as fc:
-        fn()
-    return float(fc.get_total_flops())
+    try:
+        with FlopCounterMode(display=False, custom_mapping=sdpa_flop_mapping()) as fc:
+            fn()
+        return float(fc.get_total_flops())
+    except Exception as e:  # noqa: BLE001 - reported, not raised
+        print(f"  [flops] counting failed: {type(e).__name__}: {str(e)[:200]}", flush=True)
+        return float("nan")
+
+
+def profile_calls(fn: Callable[[], Any], device: torch.device, out: str | None, tag: str) -> str:
+    """torch.profiler over 3 calls: the ops by host time and by device time, written to
+    ``profile_<tag>.txt`` under ``out`` (where the host time of ``pre`` goes); returns the path or
+    an error string (profiling never fails an item)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    try:
+        with profile(activities=acts, record_shapes=False) as prof:
+            for _ in range(3):
+                fn()
+        ka = prof.key_averages()
+        text = "by self host time (3 calls)\n" + ka.table(sort_by="self_cpu_time_total", row_limit=40)
+        if device.type == "cuda":
+            text += "\nby device time (3 calls)\n" + ka.table(sort_by="self_device_time_total", row_limit=25)
+        if not out:
+            return "no --out"
+        path = Path(out) / f"profile_{tag}.txt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+        trace = path.with_suffix(".trace.json")
+        prof.export_chrome_trace(str(trace))  # chrome://tracing / perfetto: host gaps between launches
+        import gzip
+
+        (trace.parent / (trace.name + ".gz")).write_bytes(gzip.compress(trace.read_bytes()))
+        trace.unlink()
+        return str(path)
+    except Exception as e:  # noqa: BLE001 - reported, not raised
+        return f"error: {type(e).__name__}: {str(e)[:200]}"
 
 
 def param_bytes(params: Iterator[nn.Parameter] | list[nn.Parameter]) -> int:
@@ -604,9 +722,11 @@ class Runner:
             head = build_head(case, bb, emb, self.device, self.dtype, n_tok)
             policy = VLAPolicy(bb, head, emb).to(self.device).eval()
             policy.requires_grad_(False)  # inference only (also keeps FlopCounterMode's module tracker quiet)
-            undo = [wrap_head(head, variant, self.device)] if variant != "eager" else []
+            undo = [wrap_head(head, variant, self.device)] if variant not in ("eager", "static") else []
             if variant == "compile-lm":
                 undo.append(compile_lm(bb, head))
+            if variant in ("static", "static-graph"):
+                undo.append(static_prefix(bb, head, variant == "static-graph", self.device))
             probe = Probe(policy, self.device)
             raw = self.raw_obs()
             try:
@@ -676,15 +796,21 @@ class Runner:
         item["bytes"] = bytes_per_chunk(policy, prefix_len, n_tok or 0)
         if variant == "eager":
             self.eager_flops[key] = count_flops(lambda: probe.call(raw, INSTRUCTION))
-            if self.device.type == "cuda":
-                item["syncs"] = count_syncs(lambda: probe.call(raw, INSTRUCTION))
+        if self.device.type == "cuda" and (variant == "eager" or variant in SYNC_COUNTED):
+            item["syncs"] = count_syncs(lambda: probe.call(raw, INSTRUCTION))
         if key in self.eager_flops:  # the same work in every variant: counted once, on the eager run
             item["flops"] = self.eager_flops[key]
+        if f"{case.key}:{variant}" in {p for p in (a.profile or "").split(",") if p}:
+            item["profile"] = profile_calls(
+                lambda: probe.call(raw, INSTRUCTION), self.device, a.out, f"{case.key}_{variant}"
+            )
         return item
 
     def floors(self, item: dict[str, Any]) -> dict[str, float]:
         ceil = self.results.get("ceilings") or {}
         f = {"bw_ms": item["bytes"]["total"] / HBM_BW * 1e3}
+        if "flops" in item and not np.isfinite(item["flops"]):
+            item.pop("flops")
         if "flops" in item:
             f["flop_ms"] = item["flops"] / BF16_PEAK * 1e3
         if ceil:
@@ -702,7 +828,7 @@ class Runner:
             case = self.cases[ck]
             compiles = variant in ("compile", "compile-lm")
             est = (
-                a.item_timeout_s if compiles else ITEM_COST[case.head] + (5.0 if variant == "graph" else 0.0)
+                a.item_timeout_s if compiles else ITEM_COST[case.head] + (5.0 if "graph" in variant else 0.0)
             )
             if a.budget_s and self.elapsed() + est > a.budget_s:
                 print(
@@ -891,6 +1017,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         action="store_true",
         help="TRANSFORMERS_DISABLE_TORCH_CHECK=1: skip transformers' data-dependent input checks",
     )
+    ap.add_argument("--profile", default="", help="case:variant items to profile (3 calls, tables to --out)")
     ap.add_argument("--meta-only", action="store_true", help="full-size cases on meta: sizes and floors only")
     ap.add_argument("--out", default=os.environ.get("OUT"), help="folder for infer_8b.json")
     args = ap.parse_args(argv)
@@ -911,7 +1038,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         args.host_px = 32 if args.host_px == 256 else args.host_px
         if args.fast_tokens == "30,60":
             args.fast_tokens = "4,8"
-        args.plan = args.plan or "a:eager,a:graph,b:eager,c2b:eager,c2b:graph"
+        args.plan = args.plan or "a:eager,a:graph,a:static,a:static-graph,b:eager,c2b:eager,c2b:graph"
         args.budget_s = 0.0
     if args.build != "meta" and args.build != device.type:
         args.build = device.type
@@ -920,7 +1047,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.no_hf_checks:
         os.environ["TRANSFORMERS_DISABLE_TORCH_CHECK"] = "1"
     if device.type != "cuda" and args.compile_backend == "inductor":  # inductor on a CPU needs a toolchain
-        plan = [p for p in plan if p[1] in ("eager", "graph")]
+        plan = [p for p in plan if p[1] in ("eager", "graph", "static", "static-graph")]
     dtype = torch.float32 if args.tiny else torch.bfloat16
     import transformers
 

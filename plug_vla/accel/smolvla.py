@@ -178,6 +178,43 @@ def pixel_shuffle(x: Tensor, s: int) -> Tensor:
     return x.reshape(b, n // (s * s), c * s * s)
 
 
+def vision_stack(x: Tensor, layers: list[tuple[Tensor, ...]], *, heads: int, eps: float) -> Tensor:
+    """Every encoder layer (``compile_scope="stage"``: one compiled graph, fused across layers)."""
+    for lp in layers:
+        x = vision_layer(x, *lp, heads=heads, eps=eps)
+    return x
+
+
+def llm_stack(
+    x: Tensor, cos: Tensor, sin: Tensor, mask: Tensor, layers: list[tuple[Tensor, ...]],
+    last: tuple[Tensor, Tensor], *, heads: int, kvh: int, hd: int, eps: float,
+) -> list[tuple[Tensor, Tensor]]:  # fmt: skip
+    """Every LLM layer over the prefix; each layer's (K, V), the last layer's alone."""
+    kv = []
+    for lp in layers:
+        x, k, v = llm_layer(x, cos, sin, mask, *lp, heads=heads, kvh=kvh, hd=hd, eps=eps)
+        kv.append((k, v))
+    kv.append(llm_kv(x, cos, sin, *last, kvh=kvh, hd=hd, eps=eps))
+    return kv
+
+
+def expert_stack(
+    x: Tensor, c: Tensor, rope: tuple[Tensor, Tensor], rel_rope: tuple[Tensor, Tensor],
+    kvs: list[tuple[Tensor, Tensor]], joint: Tensor, cross: Tensor, layers: list[tuple[Tensor, ...]],
+    pin: tuple[Tensor, ...], pout: tuple[Tensor, ...], *, kinds: tuple[str, ...], heads: int, kvh: int,
+    hd: int, eps: float,
+) -> Tensor:  # fmt: skip
+    """One velocity evaluation: action-time tokens, every expert layer, the output projection."""
+    e = suffix_in(x, c, *pin)
+    for i, kind in enumerate(kinds):
+        k, v = kvs[i]
+        if kind == "joint":
+            e = expert_joint(e, *rope, k, v, joint, *layers[i], heads=heads, kvh=kvh, hd=hd, eps=eps)
+        else:
+            e = expert_cross(e, *rel_rope, k, v, cross, *layers[i], heads=heads, hd=hd, eps=eps)
+    return suffix_out(e, *pout, eps=eps)
+
+
 # ---------------------------------------------------------------------------------------------
 # The engine
 # ---------------------------------------------------------------------------------------------
@@ -216,7 +253,10 @@ class SmolVLAEngine:
     """Fast inference and training of a SmolVLA-class ``VLAPolicy`` (see the module docstring).
 
     ``dtype`` is the compute dtype (weights are packed into it; the Euler state stays float32).
-    ``compile`` wraps each layer function in ``torch.compile`` (True: all; or some of ``PARTS``). ``predict`` takes host numpy
+    ``compile`` wraps each layer function in ``torch.compile`` (True: all; or some of ``PARTS``);
+    ``compile_scope="stage"`` compiles each stage instead (the vision tower, the LLM over the prefix,
+    one velocity evaluation) as one graph, so inductor fuses across layer boundaries and a chunk
+    launches fewer kernels (the layers are unrolled: longer compiles). ``predict`` takes host numpy
     images (H, W, 3) or (3, H, W) uint8, the raw state and the instruction, and returns host
     numpy actions (H, raw action dim); ``capture()`` records it as one CUDA graph.
     """
@@ -226,7 +266,9 @@ class SmolVLAEngine:
         policy: Any,
         *,
         dtype: torch.dtype = torch.bfloat16,
-        compile: bool = False,
+        compile: bool | Iterable[str] = False,
+        compile_scope: str = "layer",
+        compile_backend: str = "inductor",
         text_len: int | None = None,
     ) -> None:
         from plug_vla.backbones.smolvlm import SmolVLMBackbone
@@ -270,7 +312,11 @@ class SmolVLAEngine:
             raise ContractError(
                 "SmolVLAEngine handles plain (non-rotation, non-relative) state and action keys"
             )
+        if compile_scope not in ("layer", "stage"):
+            raise ValueError(f"compile_scope must be 'layer' or 'stage', got {compile_scope!r}")
+        self.scope, self.backend = compile_scope, compile_backend
         self._functions(compile)
+        self._pack_cache: dict[tuple[Any, ...], tuple[Any, Tensor]] = {}
         self.refresh()
         self.graph: Any = None
         self._bufs: dict[str, Tensor] | None = None
@@ -292,8 +338,21 @@ class SmolVLAEngine:
         def bind(part: str, fn: Callable[..., Any], **kw: Any) -> Callable[..., Any]:
             # compile the module-level function itself: its code object keys the compile cache, and
             # the constant keyword arguments become guards
-            f = torch.compile(fn, dynamic=False, fullgraph=True) if part in parts else fn
+            f = (
+                torch.compile(fn, dynamic=False, fullgraph=True, backend=self.backend)
+                if part in parts
+                else fn
+            )
             return lambda *args: f(*args, **kw)
+
+        stage = self.scope == "stage"
+        self.s_vis = self.s_llm = self.s_exp = None
+        if stage:  # the per-layer functions below stay eager (training's state path uses them)
+            self.s_vis = bind("vision", vision_stack, heads=self.v_heads, eps=self.v_eps)
+            self.s_llm = bind("llm", llm_stack, heads=self.heads, kvh=self.kvh, hd=self.hd, eps=self.eps)
+            self.s_exp = bind("expert", expert_stack, kinds=tuple(self.kinds), heads=self.e_heads,
+                              kvh=self.e_kvh, hd=self.e_hd, eps=self.e_eps)  # fmt: skip
+            parts = set()
 
         kw = {"heads": self.heads, "kvh": self.kvh, "hd": self.hd, "eps": self.eps}
         ekw = {"heads": self.e_heads, "hd": self.e_hd, "eps": self.e_eps}
@@ -306,13 +365,28 @@ class SmolVLAEngine:
         self.f_in = bind("suffix", suffix_in)
         self.f_out = bind("suffix", suffix_out, eps=self.e_eps)
 
-    def packs(self) -> dict[str, Any]:
+    def packs(self, cache_frozen: bool = False) -> dict[str, Any]:
         """Weights in the compute dtype, fused where layers concatenate projections. Differentiable
-        (``torch.cat`` / ``.to``) so a training step builds them from the live parameters."""
+        (``torch.cat`` / ``.to``) so a training step builds them from the live parameters.
+        ``cache_frozen``: a packed tensor made only of frozen parameters is built once and reused
+        while its sources are unchanged (same storage, dtype and version): a training step with the
+        VLM frozen then packs only the expert."""
         dt = self.dtype
+        cache = self._pack_cache if cache_frozen else None
 
-        def c(*ts: Tensor) -> Tensor:
-            return (torch.cat(ts, 0) if len(ts) > 1 else ts[0]).to(dt)
+        def c(*ts: Tensor, make: Callable[[], Tensor] | None = None) -> Tensor:
+            def build() -> Tensor:
+                return make() if make is not None else (torch.cat(ts, 0) if len(ts) > 1 else ts[0]).to(dt)
+
+            if cache is None or any(t.requires_grad for t in ts):
+                return build()
+            key = (make is not None, *(id(t) for t in ts))
+            stamp = tuple((t.data_ptr(), t.dtype, t._version) for t in ts)
+            hit = cache.get(key)
+            if hit is None or hit[0] != stamp:
+                with torch.no_grad():
+                    hit = cache[key] = (stamp, build())
+            return hit[1]
 
         m = self.bb.vlm.model
         vm = m.vision_model
@@ -321,7 +395,10 @@ class SmolVLAEngine:
         p: dict[str, Any] = {
             "patch_w": c(pe.weight.reshape(pe.weight.shape[0], -1)),
             "patch_b": c(pe.bias),
-            "pos": c(vm.embeddings.position_embedding(self._vision_positions(n_side))),
+            "pos": c(
+                vm.embeddings.position_embedding.weight,
+                make=lambda: vm.embeddings.position_embedding(self._vision_positions(n_side)).to(dt),
+            ),
             "post": (c(vm.post_layernorm.weight), c(vm.post_layernorm.bias)),
             "conn": c(m.connector.modality_projection.proj.weight),
             "embed": c(self.bb.language_model.get_input_embeddings().weight),
@@ -435,8 +512,11 @@ class SmolVLAEngine:
         n, s = pixels.shape[0], self.size[0] // self.patch
         x = pixels.view(n, 3, s, self.patch, s, self.patch).permute(0, 2, 4, 1, 3, 5).reshape(n, s * s, -1)
         x = F.linear(x, p["patch_w"], p["patch_b"]) + p["pos"]
-        for lp in p["vis"]:
-            x = self.f_vis(x, *lp)
+        if self.s_vis is not None:
+            x = self.s_vis(x, p["vis"])
+        else:
+            for lp in p["vis"]:
+                x = self.f_vis(x, *lp)
         x = F.layer_norm(x, (x.shape[-1],), *p["post"], self.v_eps)
         x = F.linear(pixel_shuffle(x, self.sf), p["conn"])
         return x.reshape(batch, -1, x.shape[-1])
@@ -478,6 +558,8 @@ class SmolVLAEngine:
         pos = (valid.long().cumsum(1) - 1).clamp_min(0)
         cos, sin = rope_tables(pos, self.hd, self.rope_base)
         mask = self.prefix_mask(valid)
+        if self.s_llm is not None:
+            return self.s_llm(x, cos, sin, mask, p["llm"][:-1], p["llm_last"]), valid.sum(1)
         kv = []
         for lp in p["llm"][:-1]:
             x, k, v = self.f_llm(x, cos, sin, mask, *lp)
@@ -533,6 +615,9 @@ class SmolVLAEngine:
         }
 
     def velocity(self, x: Tensor, c: Tensor, ctx: Mapping[str, Any], p: Mapping[str, Any]) -> Tensor:
+        if self.s_exp is not None:
+            return self.s_exp(x, c, ctx["rope"], self.rel_rope, ctx["kv"], ctx["joint"], ctx["cross"],
+                              p["exp"], p["in"], p["out"])  # fmt: skip
         e = self.f_in(x, c, *p["in"])
         cos, sin = ctx["rope"]
         rcos, rsin = self.rel_rope
@@ -691,7 +776,7 @@ class SmolVLAEngine:
     ) -> Tensor:  # fmt: skip
         """The flow-matching loss of one batch (device tensors, raw state/actions): lerobot's
         ``SmolVLAPolicy.forward`` for the same noise and time. ``full``: gradients into the VLM too."""
-        p = self.packs()
+        p = self.packs(cache_frozen=True)
         b = images.shape[0]
         st, aff = self.state_aff, self.action_aff
         s_norm = F.pad((state_raw.float() - st.shift) / st.scale, (0, self.emb.model_state_dim - st.raw_dim))

@@ -600,9 +600,7 @@ class HFVLMBackbone(Backbone):
         """(B, cams, 3, H, W) normalized pixels in the vision dtype and (B, cams) bool camera masks."""
         b, dev = obs.batch_size, self.device
         h, w = self.image_size
-        mean, std = self.mean_std
-        mean_t = torch.tensor(mean, device=dev).view(1, 3, 1, 1)
-        std_t = torch.tensor(std, device=dev).view(1, 3, 1, 1)
+        mean_t, std_t = self._norm_tensors(dev)
         pixels, masks = [], []
         for cam in self.schema.cameras:
             allowed = cam.optional or self.config.allow_missing_cameras
@@ -635,6 +633,19 @@ class HFVLMBackbone(Backbone):
             pixels.append((x - mean_t) / std_t)
             masks.append(m)
         return torch.stack(pixels, 1).to(self.vision_dtype), torch.stack(masks, 1)
+
+    def _norm_tensors(self, dev: torch.device) -> tuple[Tensor, Tensor]:
+        """(1, 3, 1, 1) mean and std on ``dev``, made once per device (no host->device copy per call)."""
+        cache: dict[str, tuple[Tensor, Tensor]] = self.__dict__.setdefault("_norm_cache", {})
+        got = cache.get(str(dev))
+        if got is None:
+            mean, std = self.mean_std
+            got = (
+                torch.tensor(mean, device=dev).view(1, 3, 1, 1),
+                torch.tensor(std, device=dev).view(1, 3, 1, 1),
+            )
+            cache[str(dev)] = got
+        return got
 
     @property
     def vision_dtype(self) -> torch.dtype:

@@ -10,10 +10,16 @@ and std 0.5.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from plug_vla.backbones.hf_vlm import preset_param_counts_for
-from plug_vla.backbones.qwen_vl_common import QWEN3_VL_CHAT_TEMPLATE, QwenVLBackbone
+import torch
+from torch import Tensor, nn
+
+from plug_vla.backbones.hf_vlm import _KV_RECORD, preset_param_counts_for
+from plug_vla.backbones.lm import HFLanguageModel, PrefixCache
+from plug_vla.backbones.qwen_vl_common import QWEN3_VL_CHAT_TEMPLATE, QwenVLBackbone, patch_rows
+from plug_vla.contracts import Features, Observation
 
 # Architecture values from the published config.json files; parameter counts from the published
 # safetensors metadata (huggingface.co/api/models/<id>: safetensors.total), which the meta-device
@@ -160,8 +166,55 @@ PUBLISHED: dict[str, tuple[int, str]] = {
 }
 
 
+@dataclass
+class StaticPrefix:
+    """What one static-shape prefix needs besides the pixels: every tensor here depends only on the
+    instructions, the camera geometry and (``vision_pos``) the vision tower's position table."""
+
+    ids: Tensor  # (B, N) token ids
+    valid: Tensor  # (B, N) text validity (= the token mask: no camera can be masked)
+    pos: Tensor  # (3, B, N) M-RoPE positions
+    image_index: Tensor  # (n_image_tokens,) flat indices into B * N of the image tokens, in order
+    rope: tuple[Tensor, Tensor]  # the LLM's (cos, sin) for ``pos``
+    attn_mask: Any  # transformers' create_causal_mask result (None: causal SDPA without a mask)
+    vision_rope: tuple[Tensor, Tensor]  # the vision tower's (cos, sin) per patch
+    vision_pos: Tensor  # (patches, hidden) interpolated position embeddings
+    vision_pos_key: tuple[int, int]  # (data_ptr, _version) of pos_embed.weight they came from
+
+
+def vision_block(block: nn.Module, x: Tensor, rope: tuple[Tensor, Tensor], n_images: int) -> Tensor:
+    """One ``Qwen3VLVisionBlock`` on ``n_images`` images of the same patch count, with one batched
+    attention call (images as the batch) instead of transformers' per-image split, which reads the
+    lengths back to the host (``tolist``) in every block. Same arithmetic as the block's forward,
+    through the same attention function (``sdpa_attention_forward`` for SDPA)."""
+    from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS
+    from transformers.models.qwen3_vl.modeling_qwen3_vl import (
+        apply_rotary_pos_emb_vision,
+        eager_attention_forward,
+    )
+
+    attn = block.attn
+    s = x.shape[0]
+    h = block.norm1(x)
+    q, k, v = attn.qkv(h).reshape(s, 3, attn.num_heads, -1).permute(1, 0, 2, 3).unbind(0)
+    q, k = apply_rotary_pos_emb_vision(q, k, *rope)
+    q, k, v = (t.reshape(n_images, s // n_images, attn.num_heads, -1).transpose(1, 2) for t in (q, k, v))
+    fn = ALL_ATTENTION_FUNCTIONS.get_interface(attn.config._attn_implementation, eager_attention_forward)
+    o, _ = fn(attn, q, k, v, attention_mask=None, scaling=attn.scaling, dropout=0.0, is_causal=False)
+    x = x + attn.proj(o.reshape(s, -1).contiguous())  # o: (n_images, L, heads, head_dim)
+    return x + block.mlp(block.norm2(x))
+
+
 class Qwen3VLBackbone(QwenVLBackbone):
-    """Qwen3-VL prefix encoder; see the module docstring."""
+    """Qwen3-VL prefix encoder; see the module docstring.
+
+    ``static_prefix = True`` (inference) routes ``encode`` through ``encode_static`` where it applies:
+    the same numbers as transformers' forward, with everything that depends only on the
+    instruction and the image geometry cached, and the vision tower and LLM prefix free of host
+    syncs and host->device copies (``vision_static`` / ``lm_static`` can be captured as CUDA graphs).
+    """
+
+    static_prefix: bool = False
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = PRESETS
     PUBLISHED: ClassVar[dict[str, tuple[int, str]]] = PUBLISHED
@@ -176,6 +229,153 @@ class Qwen3VLBackbone(QwenVLBackbone):
         from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
         return Qwen3VLConfig, Qwen3VLForConditionalGeneration
+
+    # -- static-shape inference path ----------------------------------------------------------
+    def static_applies(self) -> bool:
+        """Whether ``encode_static`` gives exactly ``encode``'s result: no camera can be masked (the
+        token mask is then the text validity), no hidden states exposed, no grad, SDPA everywhere."""
+        vis_impl = self.vlm.model.visual.config._attn_implementation
+        return (
+            not torch.is_grad_enabled()
+            and not self._expose
+            and not self.config.allow_missing_cameras
+            and not any(c.optional for c in self.schema.cameras)
+            and self.config.attn_implementation == "sdpa"
+            and vis_impl == "sdpa"
+        )
+
+    def static_inputs(self, instructions: tuple[str, ...]) -> StaticPrefix:
+        """The cached ``StaticPrefix`` of a batch of instructions (built on the first call)."""
+        cache: dict[tuple[str, ...], StaticPrefix] = self.__dict__.setdefault("_static_cache", {})
+        vis = self.vlm.model.visual
+        w = vis.pos_embed.weight
+        key_w = (w.data_ptr(), w._version)
+        sp = cache.get(instructions)
+        if (
+            sp is not None
+            and sp.vision_pos_key == key_w
+            and sp.ids.device == self.device
+            and sp.rope[0].dtype == self.dtype
+        ):
+            return sp
+        dev = self.device
+        with torch.no_grad():
+            ids, valid = self.tokenize(instructions, dev)
+            pos = self.position_ids(ids, valid, valid)
+            n_cam = len(self.schema.cameras)
+            b = ids.shape[0]
+            ph, pw = self.image_size[0] // self.patch_size, self.image_size[1] // self.patch_size
+            grid = torch.tensor([[1, ph, pw]] * (b * n_cam), dtype=torch.long, device=dev)
+            rot = vis.rot_pos_emb(grid)
+            emb = torch.cat((rot, rot), dim=-1)
+            vision_pos = vis.fast_pos_embed_interpolate(grid)
+            lm = self.language_model
+            embeds = torch.zeros(b, ids.shape[1], lm.config.hidden_size, device=dev, dtype=self.dtype)
+            from transformers.masking_utils import create_causal_mask
+
+            attn_mask = create_causal_mask(
+                config=lm.config,
+                inputs_embeds=embeds,
+                attention_mask=valid,
+                past_key_values=None,
+                position_ids=None,
+            )
+            sp = StaticPrefix(
+                ids=ids,
+                valid=valid,
+                pos=pos,
+                image_index=torch.nonzero((ids == self.image_token_id).flatten()).flatten(),
+                rope=lm.rotary_emb(embeds, pos),
+                attn_mask=attn_mask,
+                vision_rope=(emb.cos(), emb.sin()),
+                vision_pos=vision_pos,
+                vision_pos_key=key_w,
+            )
+        if len(cache) >= 256:
+            cache.clear()
+        cache[instructions] = sp
+        return sp
+
+    def vision_static(
+        self, patches: Tensor, vision_pos: Tensor, cos: Tensor, sin: Tensor, n_images: int
+    ) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """The vision tower on ``n_images`` same-size images: (merged image embeddings, DeepStack
+        features), as ``Qwen3VLVisionModel.forward`` computes them, without host syncs."""
+        vis = self.vlm.model.visual
+        x = vis.patch_embed(patches.type(vis.dtype)) + vision_pos
+        deep = []
+        for i, blk in enumerate(vis.blocks):
+            x = vision_block(blk, x, (cos, sin), n_images)
+            if i in vis.deepstack_visual_indexes:
+                deep.append(vis.deepstack_merger_list[vis.deepstack_visual_indexes.index(i)](x))
+        return vis.merger(x), tuple(deep)
+
+    def lm_static(
+        self,
+        ids: Tensor,
+        image_index: Tensor,
+        image_embeds: Tensor,
+        deepstack: tuple[Tensor, ...],
+        cos: Tensor,
+        sin: Tensor,
+        attn_mask: Any,
+    ) -> Tensor:
+        """The LLM over the prefix (image embeddings merged, DeepStack added to the first layers'
+        image positions) as ``Qwen3VLTextModel.forward``; index writes instead of boolean masks."""
+        lm = self.language_model
+        x = lm.embed_tokens(ids)
+        b, n, d = x.shape
+        x = x.reshape(b * n, d).index_copy(0, image_index, image_embeds.to(x.dtype)).reshape(b, n, d)
+        for i, layer in enumerate(lm.layers):
+            x = layer(
+                x,
+                attention_mask=attn_mask,
+                position_ids=None,
+                past_key_values=None,
+                position_embeddings=(cos, sin),
+            )
+            if i < len(deepstack):
+                flat = x.reshape(b * n, d)
+                flat = flat.index_copy(
+                    0, image_index, flat.index_select(0, image_index) + deepstack[i].to(x.dtype)
+                )
+                x = flat.reshape(b, n, d)
+        return lm.norm(x)
+
+    def encode_static(self, obs: Observation, *, want_layer_kv: bool = False) -> Features:
+        """``encode`` for static shapes (see ``static_applies``), same Features."""
+        sp = self.static_inputs(tuple(obs.instruction))
+        pixels, _ = self.camera_pixels(obs)
+        n_images = pixels.shape[0] * pixels.shape[1]
+        patches = patch_rows(pixels.flatten(0, 1), self.patch_size, self.merge_size, self.temporal_patch_size)
+        token = _KV_RECORD.set({}) if want_layer_kv else None
+        try:
+            embeds, deep = self.vision_static(patches, sp.vision_pos, *sp.vision_rope, n_images)
+            tokens = self.lm_static(sp.ids, sp.image_index, embeds, deep, *sp.rope, sp.attn_mask)
+            record = _KV_RECORD.get()
+        finally:
+            if token is not None:
+                _KV_RECORD.reset(token)
+        layer_kv: tuple[tuple[Tensor, Tensor], ...] = ()
+        cache = None
+        if want_layer_kv:
+            assert record is not None
+            layer_kv = tuple(record[id(layer.self_attn)] for layer in self.language_model.layers)
+            next_pos = sp.pos.amax(0).masked_fill(~sp.valid, -1).amax(1) + 1
+            cache = PrefixCache(kv=layer_kv, mask=sp.valid, next_pos=next_pos)
+        return Features(
+            tokens=tokens,
+            mask=sp.valid,
+            layers=(),
+            layer_kv=layer_kv,
+            lm=HFLanguageModel(self, cache, obs),
+            cache=cache,
+        )
+
+    def encode(self, obs: Observation, *, want_layer_kv: bool = False) -> Features:
+        if self.static_prefix and self.static_applies():
+            return self.encode_static(obs, want_layer_kv=want_layer_kv)
+        return super().encode(obs, want_layer_kv=want_layer_kv)
 
 
 def preset_param_counts() -> dict[str, tuple[int, int, str]]:

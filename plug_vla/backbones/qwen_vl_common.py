@@ -23,14 +23,20 @@ def patchify(pixels: Tensor, patch: int, merge: int, temporal: int) -> tuple[Ten
     The patch order is the Qwen2-VL image processor's: merge-size blocks of patches are contiguous,
     and a still image is repeated ``temporal`` times along time.
     """
+    n, _, h, w = pixels.shape
+    flat = patch_rows(pixels, patch, merge, temporal)
+    grid = torch.tensor([1, h // patch, w // patch], dtype=torch.long, device=pixels.device)
+    return flat, grid.expand(n, 3).contiguous()
+
+
+def patch_rows(pixels: Tensor, patch: int, merge: int, temporal: int) -> Tensor:
+    """The patch rows of ``patchify`` alone (no grid tensor: no host->device copy)."""
     n, c, h, w = pixels.shape
     gh, gw = h // patch, w // patch
     x = pixels.unsqueeze(1).expand(n, temporal, c, h, w)
     x = x.reshape(n, 1, temporal, c, gh // merge, merge, patch, gw // merge, merge, patch)
     x = x.permute(0, 1, 4, 7, 5, 8, 3, 2, 6, 9)
-    flat = x.reshape(n * gh * gw, c * temporal * patch * patch)
-    grid = torch.tensor([1, gh, gw], dtype=torch.long, device=pixels.device).expand(n, 3).contiguous()
-    return flat, grid
+    return x.reshape(n * gh * gw, c * temporal * patch * patch)
 
 
 def mrope_positions(ids: Tensor, valid: Tensor, image_token_id: int, grid_hw: tuple[int, int]) -> Tensor:

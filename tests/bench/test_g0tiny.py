@@ -23,12 +23,12 @@ def run(script: str, tmp_path: Path, *args: str) -> dict:
 
 
 def test_infer_tiny(tmp_path: Path) -> None:
-    res = run("g0tiny_infer.py", tmp_path, "--warmup", "0", "--iters", "2", "--variants", "policy,eager")
+    res = run("g0tiny_infer.py", tmp_path, "--warmup", "0", "--iters", "2", "--variants", "policy,eager,stage")
     par = res["parity"]
     assert par["pass"]
     assert max(par["engine_fp32_vs_lerobot_fp32"] + par["policy_fp32_vs_lerobot_fp32"]) < 1e-5
     names = [r["name"] for r in res["runs"]]
-    assert names == ["lerobot_fp32", "ours_policy_modules_fp32", "ours_engine_eager"]
+    assert names == ["lerobot_fp32", "ours_policy_modules_fp32", "ours_engine_eager", "ours_engine_stage"]
     for r in res["runs"]:
         assert r["host_ms"]["n"] == 2 and math.isfinite(r["host_ms"]["p50"])
     assert {"vision_ms", "prefix_ms", "step_ms"} <= set(res["runs"][0])
@@ -38,13 +38,16 @@ def test_infer_tiny(tmp_path: Path) -> None:
 
 
 def test_train_tiny(tmp_path: Path) -> None:
-    res = run("g0tiny_train.py", tmp_path, "--warmup", "0", "--iters", "1", "--no-baseline-full")
+    res = run("g0tiny_train.py", tmp_path, "--warmup", "0", "--iters", "1", "--no-baseline-full",
+              "--ours", "eager:vision+llm;graph:vision+llm@stage")  # fmt: skip
     assert res["loss_parity"]["rel"] < 1e-5
     rows = {(r["name"], r["mode"]): r for r in res["runs"]}
-    assert set(rows) == {("lerobot", "expert"), ("ours", "expert"), ("ours", "full")}
-    assert rows[("lerobot", "expert")]["trainable"] == rows[("ours", "expert")]["trainable"]
-    assert rows[("ours", "full")]["trainable"] > rows[("ours", "expert")]["trainable"]
+    assert set(rows) == {("lerobot", "expert")} | {
+        (n, m) for n in ("ours_eager", "ours_graph@stage") for m in ("expert", "full")
+    }
+    assert rows[("lerobot", "expert")]["trainable"] == rows[("ours_eager", "expert")]["trainable"]
+    assert rows[("ours_eager", "full")]["trainable"] > rows[("ours_eager", "expert")]["trainable"]
     for r in rows.values():
         assert r["samples_per_s"] > 0 and math.isfinite(r["mfu_798"])
-    assert rows[("ours", "expert")]["loader"]["samples_per_s"] > 0
-    assert 0.0 <= rows[("ours", "expert")]["data_wait_fraction"] <= 1.0
+    assert rows[("ours_eager", "expert")]["loader"]["samples_per_s"] > 0
+    assert 0.0 <= rows[("ours_graph@stage", "expert")]["data_wait_fraction"] <= 1.0

@@ -35,7 +35,7 @@ def test_tiny_run_end_to_end_without_training_only_packages(tmp_path: Path) -> N
         "import runpy, sys\n"
         f"for m in {ABSENT_ON_DEVICE!r}:\n"
         "    sys.modules[m] = None\n"
-        f"sys.argv = [{str(SCRIPT)!r}, '--tiny', '--out', {str(tmp_path)!r}]\n"
+        f"sys.argv = [{str(SCRIPT)!r}, '--tiny', '--out', {str(tmp_path)!r}, '--profile', 'a:static-graph']\n"
         f"runpy.run_path({str(SCRIPT)!r}, run_name='__main__')\n"
     )
     proc = subprocess.run(
@@ -48,6 +48,8 @@ def test_tiny_run_end_to_end_without_training_only_packages(tmp_path: Path) -> N
     assert set(items) == {
         ("a", "eager", None),
         ("a", "graph", None),
+        ("a", "static", None),
+        ("a", "static-graph", None),
         ("b", "eager", 4),
         ("b", "eager", 8),
         ("c2b", "eager", None),
@@ -61,11 +63,15 @@ def test_tiny_run_end_to_end_without_training_only_packages(tmp_path: Path) -> N
         assert it["bytes"]["total"] > 0 and it["floors"]["floor_ms"] > 0
         if variant == "eager":
             assert it["flops"] > 0
+        elif variant.startswith("static"):  # batched per-image vision attention: float32 rounding at most
+            assert it["max_abs_diff_vs_eager"] < 1e-5
         else:  # the same static-buffer plumbing as the CUDA graph, run without capture: same chunk
             assert it["max_abs_diff_vs_eager"] == 0.0
         if case == "b":  # EOS masked: every chunk decodes exactly the forced number of tokens
             assert it["generated_tokens"] == [n_tok]
     assert "published" in proc.stdout and "OpenVLA-OFT" in proc.stdout
+    prof = Path(items[("a", "static-graph", None)]["profile"])  # host time per op, for the device run
+    assert prof.is_file() and "by self host time" in prof.read_text()
 
 
 def test_full_size_cases_on_meta(bench: ModuleType) -> None:
@@ -105,3 +111,32 @@ def test_meta_build_then_to_empty_matches_a_direct_build(bench: ModuleType) -> N
     with torch.no_grad():
         f = meta.encode(obs)
     assert torch.isfinite(f.tokens).all() and f.tokens.std() > 0
+
+
+def test_gqa_attention_flops_are_counted(bench: ModuleType) -> None:
+    """transformers calls SDPA with fewer K/V heads than query heads (GQA); torch's own formula
+    asserts on those shapes (the device run's eager items all failed there). Ours counts each query
+    head against its shared K/V head, and runs inside FlopCounterMode on the CPU kernel too."""
+    from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+
+    q, k = (1, 32, 130, 128), (1, 8, 130, 128)  # Qwen3-VL-8B's LLM: 32 query, 8 K/V heads
+    with pytest.raises(AssertionError, match="incompatible"):
+        sdpa_flop_count(q, k, k)
+    assert bench.gqa_sdpa_flop(q, k, k) == 4 * 32 * 130 * 130 * 128
+    assert bench.gqa_sdpa_flop((1, 8, 130, 128), k, k) == sdpa_flop_count((1, 8, 130, 128), k, k)
+    mapping = bench.sdpa_flop_mapping()
+    for name in ("_scaled_dot_product_flash_attention", "_scaled_dot_product_efficient_attention"):
+        assert getattr(torch.ops.aten, name) in mapping  # the CUDA kernels
+    qt, kt = torch.randn(2, 4, 10, 16), torch.randn(2, 2, 12, 16)
+    fn = lambda: torch.nn.functional.scaled_dot_product_attention(qt, kt, kt, enable_gqa=True)  # noqa: E731
+    assert bench.count_flops(fn) == 4 * 2 * 4 * 10 * 12 * 16
+    with FlopCounterMode(display=False) as plain:  # torch's default does not count this CPU kernel
+        fn()
+    assert plain.get_total_flops() == 0
+
+
+def test_flop_counting_failure_is_nan_not_an_error(bench: ModuleType) -> None:
+    def boom() -> None:
+        raise RuntimeError("counter broke")
+
+    assert np.isnan(bench.count_flops(boom))

@@ -278,3 +278,87 @@ def test_engine_chunk_makes_no_host_copies(imported: Path) -> None:
     assert len(ops) > 100  # the chunk really ran under the recorder
     bad = sorted({op for op in ops if "lift_fresh" in op or "_local_scalar_dense" in op or "item" in op})
     assert bad == [], bad
+
+
+def test_engine_stage_scope_computes_the_same_chunk(imported: Path) -> None:
+    """``compile_scope="stage"`` runs the same layer functions as one function per stage (what
+    inductor then fuses across layers): the same chunk, exactly when eager, and through dynamo's
+    full-graph trace (``aot_eager``: the tracing and autograd split inductor would get, without
+    compiling kernels) to float32 rounding."""
+    from plug_vla.accel.smolvla import SmolVLAEngine
+    from plug_vla.policy import VLAPolicy
+
+    ours = VLAPolicy.from_dir(imported)
+    s = sample(40)
+    cams = {c.name: s["images"][c.key][0].numpy() for c in SmolVLAEngine(ours, dtype=torch.float32).cams}
+    args = (cams, s["state"][0].numpy(), "pick up the red cube")
+    layer = SmolVLAEngine(ours, dtype=torch.float32).predict(*args, noise=s["noise"].clone())
+    stage = SmolVLAEngine(ours, dtype=torch.float32, compile_scope="stage")
+    assert stage.s_exp is not None
+    np.testing.assert_array_equal(stage.predict(*args, noise=s["noise"].clone()), layer)
+    torch._dynamo.reset()
+    traced = SmolVLAEngine(ours, dtype=torch.float32, compile=True, compile_scope="stage", compile_backend="aot_eager")
+    np.testing.assert_allclose(traced.predict(*args, noise=s["noise"].clone()), layer, rtol=0, atol=TOL)
+    with pytest.raises(ValueError, match="compile_scope"):
+        SmolVLAEngine(ours, dtype=torch.float32, compile_scope="model")
+
+
+def test_engine_training_step_is_capturable_and_packs_frozen_weights_once(imported: Path) -> None:
+    """What ``GraphedTrainStep`` captures on the GPU: the engine's loss (noise and time given),
+    backward and the gradient clip create no tensor from Python data and read nothing back. With the
+    VLM frozen its packed weights are built once and reused, and rebuilt when a weight changes."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from plug_vla.accel.smolvla import SmolVLAEngine
+    from plug_vla.policy import VLAPolicy
+
+    ours = VLAPolicy.from_dir(imported)
+    for n, p in ours.named_parameters():
+        p.requires_grad_(n.startswith("head."))
+    trained = [p for p in ours.parameters() if p.requires_grad]
+    engine = SmolVLAEngine(ours, dtype=torch.float32)
+    b, s = 2, sample(41, 2)
+    rows = [engine.tokens(t) for t in ("pick up the red cube", "open the drawer")]
+    d = {
+        "images": torch.stack([s["images"][c.key] for c in engine.cams], 1),
+        "cmask": torch.ones(b, len(engine.cams), dtype=torch.bool),
+        "ids": torch.tensor([r[0] for r in rows]),
+        "tmask": torch.arange(engine.text_len)[None] < torch.tensor([r[1] for r in rows])[:, None],
+        "state": s["state"], "actions": s["actions"], "is_pad": torch.zeros(b, CHUNK, dtype=torch.bool),
+        "noise": s["noise"], "time": s["time"],
+    }  # fmt: skip
+
+    def step() -> torch.Tensor:
+        loss = engine.loss(d["images"], d["cmask"], d["ids"], d["tmask"], d["state"], d["actions"], d["is_pad"],
+                           noise=d["noise"], time=d["time"])  # fmt: skip
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(trained, 1.0, foreach=True)
+        return loss.detach()
+
+    first = step()
+    cached = dict(engine._pack_cache)
+    assert len(cached) > 20  # vision and LLM packs (the expert's are trained: never cached)
+    ops: list[str] = []
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+            ops.append(str(func))
+            return func(*args, **(kwargs or {}))
+
+    ours.zero_grad(set_to_none=True)
+    with Record():
+        again = step()
+    assert torch.equal(again, first)
+    assert any("backward" in op for op in ops) and len(ops) > 200  # the backward ran under the recorder
+    bad = sorted({op for op in ops if "lift_fresh" in op or "_local_scalar_dense" in op or "item" in op})
+    assert bad == [], bad
+    assert all(engine._pack_cache[k][1] is v[1] for k, v in cached.items())  # reused, not rebuilt
+    with torch.no_grad():  # a frozen weight changes (a checkpoint load, say): its packs follow
+        ours.backbone.language_model.layers[0].mlp.down_proj.weight.mul_(3.0)
+    changed = step()
+    fresh = SmolVLAEngine(ours, dtype=torch.float32).loss(
+        d["images"], d["cmask"], d["ids"], d["tmask"], d["state"], d["actions"], d["is_pad"],
+        noise=d["noise"], time=d["time"],
+    )  # fmt: skip
+    assert abs(float(changed) - float(first)) > 1e-6
+    torch.testing.assert_close(changed, fresh.detach(), rtol=0, atol=1e-6)
