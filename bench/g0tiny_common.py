@@ -356,6 +356,11 @@ def time_left() -> float:
     return float("inf") if not d else float(d) - time.time()
 
 
+def min_left(default: float) -> float:
+    """Seconds a variant needs before the deadline to be started (``$G0_MIN_LEFT`` overrides)."""
+    return float(os.environ.get("G0_MIN_LEFT", default))
+
+
 def out_dir(arg: str | None) -> Path:
     p = Path(arg or os.environ.get("OUT") or HERE / "out")
     p.mkdir(parents=True, exist_ok=True)

@@ -188,7 +188,7 @@ def main() -> int:
         record(name, host, ev, capture_s=cap, **extra, **split, final_bf16_vs_lerobot_fp32=max(chk))
 
     for v in variants:
-        if C.time_left() < 90:
+        if C.time_left() < C.min_left(90):
             log(f"!! skipping {v}: {C.time_left():.0f} s left before the call's deadline")
             res["runs"].append({"name": v, "error": "skipped: deadline"})
             continue

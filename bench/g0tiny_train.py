@@ -285,7 +285,7 @@ def main() -> int:
             trainable = set_trainable_ours(ours, mode)
             ours.train()
             for b in full_batches if mode == "full" else ours_batches:
-                if C.time_left() < 60:
+                if C.time_left() < C.min_left(60):
                     log(
                         f"!! skipping {name} {mode} B={b}: {C.time_left():.0f} s left before the call's deadline"
                     )
