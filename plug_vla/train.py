@@ -42,6 +42,10 @@ class TrainerConfig:
     check_val_every_n_epoch: int | None = None
     enable_progress_bar: bool = True
     deterministic: bool = False
+    # exponential moving average of the weights (Lightning's EMAWeightAveraging; not a Trainer argument):
+    # the saved policy holds the average, which smooths the closed-loop outcome of the last steps' noise
+    ema_decay: float | None = None
+    ema_start_step: int = 0
     checkpoint_every_n_steps: int = 0  # 0 = only at the end
     keep_checkpoints: int = 2  # newest complete checkpoints kept (-1: all)
     # <run>/steps.jsonl, one line per batch: "metrics" (step, loss, lr), "batches" (+ episode and frame
@@ -341,6 +345,12 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
             AtomicCheckpoint(ckpt_dir, every_n_steps=t.checkpoint_every_n_steps, keep=t.keep_checkpoints),
             LearningRateMonitor(logging_interval="step"),
         ]
+        if t.ema_decay is not None:
+            from lightning.pytorch.callbacks import EMAWeightAveraging
+
+            if not 0.0 < t.ema_decay < 1.0:
+                raise ConfigError(f"trainer.ema_decay must be in (0, 1), got {t.ema_decay}")
+            callbacks.append(EMAWeightAveraging(decay=t.ema_decay, update_starting_at_step=t.ema_start_step))
         if t.step_log != "off":
             callbacks.append(StepLog(run_dir / "steps.jsonl", batches=t.step_log == "batches"))
         sim_eval = None

@@ -138,3 +138,20 @@ def test_validate_and_cp(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     r = run_cli("validate", str(tmp_path / "mine.yaml"))
     assert r.returncode == 0, r.stderr
+
+
+def test_train_with_weight_ema_saves_the_average(tiny_demo_dataset: Path, tmp_path: Path) -> None:
+    """``trainer.ema_decay`` adds Lightning's EMAWeightAveraging: the saved policy holds the average
+    (different from the same run without it)."""
+    import torch
+    from safetensors.torch import load_file
+
+    def weights(*extra: str) -> dict:
+        runs = tmp_path / ("runs" + str(len(extra)))
+        r = _train(tiny_demo_dataset, runs, *extra)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return load_file(next(runs.rglob("policy/model.safetensors")))
+
+    plain, ema = weights(), weights("++trainer.ema_decay=0.5", "++trainer.ema_start_step=1")
+    assert plain.keys() == ema.keys()
+    assert any(not torch.equal(plain[k], ema[k]) for k in plain)

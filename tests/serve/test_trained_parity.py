@@ -1,6 +1,12 @@
 """The trained demo policy served by ``plug-vla serve`` and run in process: the same action at every
-step (within 1e-6), the same outcome in every episode, and the task solved on at least half the seeds.
-``plug-vla eval --server`` runs the same full MuJoCo episodes through the server and agrees.
+step (within 1e-6), the same outcome in every episode, and the task solved on a quarter of the seeds
+or more. ``plug-vla eval --server`` runs the same full MuJoCo episodes through the server and agrees.
+Episodes replan as the demo recipe evaluates (``eval.replan_every``, 4 of the 8 actions).
+
+Why a quarter: the same recipe on the same recording lands anywhere from 38% to 100% held-out
+(docs/EVAL.md: CPU training is not bit-reproducible, and 1500 steps of it amplify the last-bit
+differences), and on these 12 seeds its weakest measured policies solve 7/12. An untrained or
+vision-blind policy solves none (the demo's blank-camera and other-instruction controls: 0%).
 
 Uses tests/conftest.py's session ``demo_policy_dir`` (the demo recipe trained once per session).
 """
@@ -21,7 +27,7 @@ from tests.serve.conftest import ServeProcess, start_serve
 
 EPISODES = 12
 SEED0 = 1_000_000  # plug-vla eval's default first seed: the CLI run below plays the same episodes
-MIN_SUCCESS = 0.5
+MIN_SUCCESS = 0.25
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +46,13 @@ def trained_policy(demo_policy_dir: Path) -> Any:
     return VLAPolicy.from_dir(demo_policy_dir)
 
 
+def _replan(policy: Any) -> int:
+    """The recipe's evaluation replanning interval (the demo recipe: 4)."""
+    k = (policy.meta.recipe.get("eval") or {}).get("replan_every")
+    assert k, "the demo recipe names eval.replan_every"
+    return int(k)
+
+
 def _sim_node(policy: Any) -> dict[str, Any]:
     """The sim ``plug-vla eval <dir>`` builds: the recipe's sim node."""
     node = dict(policy.meta.recipe.get("sim") or {})
@@ -47,7 +60,7 @@ def _sim_node(policy: Any) -> dict[str, Any]:
     return node
 
 
-def _play(policy: Any, sim_node: dict[str, Any]) -> list[tuple[Any, np.ndarray]]:
+def _play(policy: Any, sim_node: dict[str, Any], replan: int) -> list[tuple[Any, np.ndarray]]:
     """EPISODES episodes as ``plug-vla eval`` schedules them (seed0 + i, tasks in turn), actions recorded."""
     from plug_vla.evaluate import PolicyActor, make_sim, run_episode
 
@@ -62,7 +75,7 @@ def _play(policy: Any, sim_node: dict[str, Any]) -> list[tuple[Any, np.ndarray]]
     out = []
     try:
         for i in range(EPISODES):
-            actor = Recording(policy)
+            actor = Recording(policy, replan)
             actor.steps = []
             rec = run_episode(env, actor, seed=SEED0 + i, task=tasks[i % len(tasks)])
             out.append((rec, np.stack(actor.steps)))
@@ -73,7 +86,7 @@ def _play(policy: Any, sim_node: dict[str, Any]) -> list[tuple[Any, np.ndarray]]
 
 @pytest.fixture(scope="module")
 def in_process(trained_policy: Any) -> list[tuple[Any, np.ndarray]]:
-    return _play(trained_policy, _sim_node(trained_policy))
+    return _play(trained_policy, _sim_node(trained_policy), _replan(trained_policy))
 
 
 def test_trained_policy_same_actions_and_outcomes_through_the_server(
@@ -84,7 +97,7 @@ def test_trained_policy_same_actions_and_outcomes_through_the_server(
     with RemotePolicy(
         trained_server.url, embodiment=trained_policy.embodiment, horizon=trained_policy.head.horizon
     ) as remote:
-        served = _play(remote, _sim_node(trained_policy))
+        served = _play(remote, _sim_node(trained_policy), _replan(trained_policy))
     for (rec_l, act_l), (rec_r, act_r) in zip(in_process, served, strict=True):
         assert (rec_r.seed, rec_r.task) == (rec_l.seed, rec_l.task)
         assert act_r.shape == act_l.shape and len(act_l) == rec_l.steps == rec_r.steps, (rec_l, rec_r)
@@ -115,10 +128,11 @@ def test_plug_vla_eval_full_episodes_through_the_server(
     env = make_sim(_sim_node(trained_policy))
     cap = env.tasks()[0].max_steps
     env.close()
-    horizon = trained_policy.head.horizon  # plug-vla eval replans after the whole chunk by default
+    replan = _replan(trained_policy)
     before = _served(trained_server)
     r = run_cli(
         "eval", str(demo_policy_dir), "sim=mujoco", f"episodes={EPISODES}", f"seed={SEED0}", "video=0",
+        f"replan_every={replan}",
         f"out={tmp_path}", "--server", trained_server.url, timeout=900,
     )  # fmt: skip
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
@@ -130,7 +144,7 @@ def test_plug_vla_eval_full_episodes_through_the_server(
     for d, (rec, _) in zip(recs, in_process, strict=True):
         assert (d["success"], d["steps"]) == (rec.success, rec.steps), (d, rec)
         assert d["steps"] <= cap  # full episodes: ended by the env (success, wrong cube, step cap)
-    chunks = sum(-(-rec.steps // horizon) for rec, _ in in_process)  # a chunk per horizon steps
+    chunks = sum(-(-rec.steps // replan) for rec, _ in in_process)  # a chunk per `replan` steps
     deadline = time.monotonic() + 10  # the server's log lines arrive through a pipe
     while _served(trained_server) - before < chunks and time.monotonic() < deadline:
         time.sleep(0.2)
