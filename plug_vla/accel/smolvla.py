@@ -178,41 +178,42 @@ def pixel_shuffle(x: Tensor, s: int) -> Tensor:
     return x.reshape(b, n // (s * s), c * s * s)
 
 
-def vision_stack(x: Tensor, layers: list[tuple[Tensor, ...]], *, heads: int, eps: float) -> Tensor:
-    """Every encoder layer (``compile_scope="stage"``: one compiled graph, fused across layers)."""
+def vision_stack(x: Tensor, layers: list[tuple[Tensor, ...]], *, layer: Callable[..., Tensor]) -> Tensor:
+    """Every encoder layer through ``layer`` (``vision_layer`` with its constants bound)."""
     for lp in layers:
-        x = vision_layer(x, *lp, heads=heads, eps=eps)
+        x = layer(x, *lp)
     return x
 
 
 def llm_stack(
     x: Tensor, cos: Tensor, sin: Tensor, mask: Tensor, layers: list[tuple[Tensor, ...]],
-    last: tuple[Tensor, Tensor], *, heads: int, kvh: int, hd: int, eps: float,
+    last: tuple[Tensor, Tensor], *, layer: Callable[..., Any], kv_layer: Callable[..., Any],
 ) -> list[tuple[Tensor, Tensor]]:  # fmt: skip
     """Every LLM layer over the prefix; each layer's (K, V), the last layer's alone."""
     kv = []
     for lp in layers:
-        x, k, v = llm_layer(x, cos, sin, mask, *lp, heads=heads, kvh=kvh, hd=hd, eps=eps)
+        x, k, v = layer(x, cos, sin, mask, *lp)
         kv.append((k, v))
-    kv.append(llm_kv(x, cos, sin, *last, kvh=kvh, hd=hd, eps=eps))
+    kv.append(kv_layer(x, cos, sin, *last))
     return kv
 
 
 def expert_stack(
     x: Tensor, c: Tensor, rope: tuple[Tensor, Tensor], rel_rope: tuple[Tensor, Tensor],
     kvs: list[tuple[Tensor, Tensor]], joint: Tensor, cross: Tensor, layers: list[tuple[Tensor, ...]],
-    pin: tuple[Tensor, ...], pout: tuple[Tensor, ...], *, kinds: tuple[str, ...], heads: int, kvh: int,
-    hd: int, eps: float,
+    pin: tuple[Tensor, ...], pout: tuple[Tensor, ...], *, kinds: tuple[str, ...],
+    joint_layer: Callable[..., Tensor], cross_layer: Callable[..., Tensor], head_in: Callable[..., Tensor],
+    head_out: Callable[..., Tensor],
 ) -> Tensor:  # fmt: skip
     """One velocity evaluation: action-time tokens, every expert layer, the output projection."""
-    e = suffix_in(x, c, *pin)
+    e = head_in(x, c, *pin)
     for i, kind in enumerate(kinds):
         k, v = kvs[i]
         if kind == "joint":
-            e = expert_joint(e, *rope, k, v, joint, *layers[i], heads=heads, kvh=kvh, hd=hd, eps=eps)
+            e = joint_layer(e, *rope, k, v, joint, *layers[i])
         else:
-            e = expert_cross(e, *rel_rope, k, v, cross, *layers[i], heads=heads, hd=hd, eps=eps)
-    return suffix_out(e, *pout, eps=eps)
+            e = cross_layer(e, *rel_rope, k, v, cross, *layers[i])
+    return head_out(e, *pout)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -345,15 +346,11 @@ class SmolVLAEngine:
             )
             return lambda *args: f(*args, **kw)
 
+        # "layer" scope: each layer function compiled, the stacks plain Python loops over them;
+        # "stage" scope: the layer functions plain, each stack compiled (fused across layers). The
+        # per-layer functions serve training's state-token path in both.
         stage = self.scope == "stage"
-        self.s_vis = self.s_llm = self.s_exp = None
-        if stage:  # the per-layer functions below stay eager (training's state path uses them)
-            self.s_vis = bind("vision", vision_stack, heads=self.v_heads, eps=self.v_eps)
-            self.s_llm = bind("llm", llm_stack, heads=self.heads, kvh=self.kvh, hd=self.hd, eps=self.eps)
-            self.s_exp = bind("expert", expert_stack, kinds=tuple(self.kinds), heads=self.e_heads,
-                              kvh=self.e_kvh, hd=self.e_hd, eps=self.e_eps)  # fmt: skip
-            parts = set()
-
+        stage_parts, parts = (parts, set()) if stage else (set(), parts)
         kw = {"heads": self.heads, "kvh": self.kvh, "hd": self.hd, "eps": self.eps}
         ekw = {"heads": self.e_heads, "hd": self.e_hd, "eps": self.e_eps}
         self.f_vis = bind("vision", vision_layer, heads=self.v_heads, eps=self.v_eps)
@@ -364,6 +361,11 @@ class SmolVLAEngine:
         self.f_cross = bind("expert", expert_cross, **ekw)
         self.f_in = bind("suffix", suffix_in)
         self.f_out = bind("suffix", suffix_out, eps=self.e_eps)
+        parts = stage_parts
+        self.s_vis = bind("vision", vision_stack, layer=self.f_vis)
+        self.s_llm = bind("llm", llm_stack, layer=self.f_llm, kv_layer=self.f_llm_kv)
+        self.s_exp = bind("expert", expert_stack, kinds=tuple(self.kinds), joint_layer=self.f_joint,
+                          cross_layer=self.f_cross, head_in=self.f_in, head_out=self.f_out)  # fmt: skip
 
     def packs(self, cache_frozen: bool = False) -> dict[str, Any]:
         """Weights in the compute dtype, fused where layers concatenate projections. Differentiable
@@ -512,11 +514,7 @@ class SmolVLAEngine:
         n, s = pixels.shape[0], self.size[0] // self.patch
         x = pixels.view(n, 3, s, self.patch, s, self.patch).permute(0, 2, 4, 1, 3, 5).reshape(n, s * s, -1)
         x = F.linear(x, p["patch_w"], p["patch_b"]) + p["pos"]
-        if self.s_vis is not None:
-            x = self.s_vis(x, p["vis"])
-        else:
-            for lp in p["vis"]:
-                x = self.f_vis(x, *lp)
+        x = self.s_vis(x, p["vis"])
         x = F.layer_norm(x, (x.shape[-1],), *p["post"], self.v_eps)
         x = F.linear(pixel_shuffle(x, self.sf), p["conn"])
         return x.reshape(batch, -1, x.shape[-1])
@@ -558,14 +556,7 @@ class SmolVLAEngine:
         pos = (valid.long().cumsum(1) - 1).clamp_min(0)
         cos, sin = rope_tables(pos, self.hd, self.rope_base)
         mask = self.prefix_mask(valid)
-        if self.s_llm is not None:
-            return self.s_llm(x, cos, sin, mask, p["llm"][:-1], p["llm_last"]), valid.sum(1)
-        kv = []
-        for lp in p["llm"][:-1]:
-            x, k, v = self.f_llm(x, cos, sin, mask, *lp)
-            kv.append((k, v))
-        kv.append(self.f_llm_kv(x, cos, sin, *p["llm_last"]))
-        return kv, valid.sum(1)
+        return self.s_llm(x, cos, sin, mask, p["llm"][:-1], p["llm_last"]), valid.sum(1)
 
     def state_kv(
         self, s: Tensor, kv: list[tuple[Tensor, Tensor]], valid: Tensor, p: Mapping[str, Any]
@@ -615,19 +606,8 @@ class SmolVLAEngine:
         }
 
     def velocity(self, x: Tensor, c: Tensor, ctx: Mapping[str, Any], p: Mapping[str, Any]) -> Tensor:
-        if self.s_exp is not None:
-            return self.s_exp(x, c, ctx["rope"], self.rel_rope, ctx["kv"], ctx["joint"], ctx["cross"],
-                              p["exp"], p["in"], p["out"])  # fmt: skip
-        e = self.f_in(x, c, *p["in"])
-        cos, sin = ctx["rope"]
-        rcos, rsin = self.rel_rope
-        for i, kind in enumerate(self.kinds):
-            k, v = ctx["kv"][i]
-            if kind == "joint":
-                e = self.f_joint(e, cos, sin, k, v, ctx["joint"], *p["exp"][i])
-            else:
-                e = self.f_cross(e, rcos, rsin, k, v, ctx["cross"], *p["exp"][i])
-        return self.f_out(e, *p["out"])
+        return self.s_exp(x, c, ctx["rope"], self.rel_rope, ctx["kv"], ctx["joint"], ctx["cross"],
+                          p["exp"], p["in"], p["out"])  # fmt: skip
 
     # -- inference -----------------------------------------------------------------------------
     def chunk(

@@ -293,12 +293,16 @@ def test_engine_stage_scope_computes_the_same_chunk(imported: Path) -> None:
     cams = {c.name: s["images"][c.key][0].numpy() for c in SmolVLAEngine(ours, dtype=torch.float32).cams}
     args = (cams, s["state"][0].numpy(), "pick up the red cube")
     layer = SmolVLAEngine(ours, dtype=torch.float32).predict(*args, noise=s["noise"].clone())
+    from torch._dynamo.utils import counters
+
     stage = SmolVLAEngine(ours, dtype=torch.float32, compile_scope="stage")
-    assert stage.s_exp is not None
     np.testing.assert_array_equal(stage.predict(*args, noise=s["noise"].clone()), layer)
     torch._dynamo.reset()
+    counters.clear()
     traced = SmolVLAEngine(ours, dtype=torch.float32, compile=True, compile_scope="stage", compile_backend="aot_eager")
     np.testing.assert_allclose(traced.predict(*args, noise=s["noise"].clone()), layer, rtol=0, atol=TOL)
+    # one graph per stage (vision tower, LLM prefix, velocity), traced whole: no per-layer graphs
+    assert counters["stats"]["unique_graphs"] == 3, dict(counters["stats"])
     with pytest.raises(ValueError, match="compile_scope"):
         SmolVLAEngine(ours, dtype=torch.float32, compile_scope="model")
 
