@@ -244,17 +244,26 @@ def cmd_eval(args: argparse.Namespace) -> int:
             task = int(only_task) if only_task is not None else tasks[i % len(tasks)]
             vid = str(out / f"{actor}_ep{i:03d}.mp4") if i < n_video else None
             jobs.append(Job(seed=seed0 + i, task=task, actor=actor, video=vid))
+    replan = opts.get("replan_every")
+    if replan is None and policy is not None and policy.meta:
+        # the interval the recipe trained for and evaluated with (eval.replan_every), not the whole chunk
+        replan = (policy.meta.recipe.get("eval") or {}).get("replan_every")
+    replan = int(replan) if replan else None
+    if policy is not None:
+        k = int(replan) if replan else policy.head.horizon
+        src = "replan_every=" if "replan_every" in opts else "the recipe's eval.replan_every" if replan else "the chunk"
+        print(f"replanning every {k} of the {policy.head.horizon} actions of a chunk ({src})")
     if args.server:
         if policy is None:
             raise ConfigError("--server needs a policy directory (its embodiment and horizon)")
         from plug_vla.serve.client import RemotePolicy
 
         remote = RemotePolicy(args.server, embodiment=policy.embodiment, horizon=policy.head.horizon)
-        recs = run_jobs(jobs, sim_node, policy=remote, workers=0, replan_every=opts.get("replan_every"))
+        recs = run_jobs(jobs, sim_node, policy=remote, workers=0, replan_every=replan)
     else:
         workers = int(opts.get("workers", 0))
         recs = run_jobs(jobs, sim_node, policy=policy, policy_dir=policy_dir, workers=workers,
-                        replan_every=opts.get("replan_every"))
+                        replan_every=replan)
     save_records(recs, out)
     if any(r.suite for r in recs):
         print(format_suite_table(suite_table(recs)))

@@ -13,7 +13,7 @@ import logging
 import multiprocessing as mp
 import os
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,7 +23,7 @@ import numpy as np
 
 from plug_vla.config import bind
 from plug_vla.registry import SIMS
-from plug_vla.sims.base import SimEnv
+from plug_vla.sims.base import SimEnv, StepInfo
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +46,10 @@ class EpisodeRecord:
     init_state: int | None = None  # official episode index (LIBERO) when the sim has one
     suite: str | None = None  # the sim's task suite (LIBERO), for per-suite tables
     subtask_steps: dict[str, int] = field(default_factory=dict)  # first step each subtask held
+    # why the episode stopped: "success", "wrong_object" (the sim ended it: another object lifted),
+    # "timeout" (the sim's own step cap), "env_done" (the sim ended it, no reason given) or
+    # "step_cap" (the runner's max_steps ran out first)
+    ended: str = ""
 
 
 def write_mp4(frames: Sequence[np.ndarray], path: Path, fps: float) -> Path:
@@ -213,11 +217,25 @@ def run_episode(
         init_state=int(episode) if isinstance(episode, int) and episode >= 0 else None,
         suite=getattr(env, "suite_name", None),
         subtask_steps=first,
+        ended=end_reason(success, info),
     )
     if video_path is not None and frames:
         write_mp4(frames, video_path, env.fps)
         rec.video = str(video_path)
     return rec
+
+
+def end_reason(success: bool, info: StepInfo | None) -> str:
+    """Why an episode stopped, from its last ``StepInfo`` (see ``EpisodeRecord.ended``)."""
+    if success:
+        return "success"
+    if info is None or not info.done:
+        return "step_cap"
+    if info.extra.get("wrong_object"):
+        return "wrong_object"
+    if info.extra.get("timeout"):
+        return "timeout"
+    return "env_done"
 
 
 def make_sim(node: dict[str, Any]) -> SimEnv:
@@ -359,6 +377,7 @@ def success_table(records: Iterable[EpisodeRecord]) -> dict[str, dict[str, Any]]
             "success": float(np.mean([r.success for r in recs])) if recs else 0.0,
             "per_instruction": {k: float(np.mean(v)) for k, v in sorted(per.items())},
             "per_instruction_n": {k: len(v) for k, v in sorted(per.items())},
+            "ended": dict(sorted(Counter(r.ended for r in recs if r.ended).items())),
         }
     return table
 
@@ -370,6 +389,8 @@ def format_table(table: dict[str, dict[str, Any]], labels: dict[str, str] | None
         lines.append(f"{labels.get(actor, actor):<44} {row['n']:>8} {100 * row['success']:>7.1f}%")
         for instr, rate in row["per_instruction"].items():
             lines.append(f"  {instr[:42]:<42} {row['per_instruction_n'][instr]:>8} {100 * rate:>7.1f}%")
+        if row.get("ended"):
+            lines.append("  ended: " + ", ".join(f"{k} {v}" for k, v in row["ended"].items()))
     return "\n".join(lines)
 
 

@@ -132,17 +132,18 @@ def test_plug_vla_eval_full_episodes_through_the_server(
     before = _served(trained_server)
     r = run_cli(
         "eval", str(demo_policy_dir), "sim=mujoco", f"episodes={EPISODES}", f"seed={SEED0}", "video=0",
-        f"replan_every={replan}",
         f"out={tmp_path}", "--server", trained_server.url, timeout=900,
-    )  # fmt: skip
+    )  # fmt: skip  (no replan_every=: eval defaults to the interval the recipe saved with the policy)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert f"replanning every {replan} of the" in r.stdout and "eval.replan_every" in r.stdout
     assert "pick up the red cube" in r.stdout and "pick up the blue cube" in r.stdout
     recs = sorted(
         (json.loads(p.read_text()) for p in (tmp_path / "episodes").glob("*.json")), key=lambda d: d["seed"]
     )
     assert [(d["seed"], d["task"]) for d in recs] == [(rec.seed, rec.task) for rec, _ in in_process]
     for d, (rec, _) in zip(recs, in_process, strict=True):
-        assert (d["success"], d["steps"]) == (rec.success, rec.steps), (d, rec)
+        assert (d["success"], d["steps"], d["ended"]) == (rec.success, rec.steps, rec.ended), (d, rec)
+        assert (d["ended"] == "success") == d["success"]
         assert d["steps"] <= cap  # full episodes: ended by the env (success, wrong cube, step cap)
     chunks = sum(-(-rec.steps // replan) for rec, _ in in_process)  # a chunk per `replan` steps
     deadline = time.monotonic() + 10  # the server's log lines arrive through a pipe
