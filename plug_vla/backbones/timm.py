@@ -89,6 +89,10 @@ class TimmBackboneConfig:
     max_text_len: int = 16  # tokens incl. [CLS]/[SEP]; longer instructions are truncated
     vocab: tuple[str, ...] = BASE_WORDS  # initial words; fit_text() adds the dataset's
     film: bool = True  # instruction-conditioned scale/shift on every vision stage
+    # FiLM on the stem's output too (the first, near-linear colour/texture features), so the
+    # instruction can gate colour-selective channels before any stage has learnt to be invariant
+    # (nets whose first feature stage is the stem, like ResNets' act1, get nothing added)
+    film_stem: bool = False
     # DrQ / diffusion-policy style random shift: replicate-pad by this many pixels (at image_size)
     # and crop back at a random offset, per image, in training mode only. 0 disables it; None (unset)
     # takes the preset's value, else 0, so an explicit 0 also switches a preset's shift off.
@@ -297,6 +301,12 @@ class TimmBackbone(Backbone):
             self.film = nn.ModuleList(FiLM(text_cfg.hidden_size, c) for c in self._stage_channels)
             for film, mod in zip(self.film, _stage_modules(self.vision), strict=True):
                 mod.register_forward_hook(film.hook)
+            stem = self._stem() if config.film_stem else None
+            if stem is not None:  # appended: film.0..n-1 stay the stages' (older policies load)
+                self.film.append(FiLM(text_cfg.hidden_size, stem[1]))
+                stem[0].register_forward_hook(self.film[-1].hook)
+        elif config.film_stem:
+            raise ValueError("backbone.film_stem needs backbone.film: true")
 
         if config.freeze:
             self.freeze(config.freeze)
@@ -311,6 +321,28 @@ class TimmBackbone(Backbone):
         if path.is_file():
             return dict(source="", file=str(path), hf_hub_id=None, url=None)
         raise FileNotFoundError(f"TimmBackbone.pretrained: no local weights at {pretrained!r}")
+
+    def _stem(self) -> tuple[nn.Module, int] | None:
+        """The stem's last module (timm names it ``stem*``) and its output channels; None when the
+        first feature stage is the stem itself (ResNets' ``act1``), which FiLM already conditions."""
+        stems = [m for n, m in self.vision.named_children() if n.startswith("stem")]
+        root = getattr(self.vision, "model", None)
+        if not stems and root is not None and hasattr(root, "stem"):
+            stems = [root.stem]
+        if not stems:
+            first = self.vision.feature_info.module_name()[0]  # type: ignore[union-attr]
+            if "." not in first and not first.startswith(("layer", "stage", "block")):
+                return None
+            raise ValueError(
+                f"backbone.film_stem: {self.config.model} has no stem module (children named stem*) and its "
+                f"first feature stage {first!r} is not one"
+            )
+        for m in reversed(list(stems[-1].modules())):  # a norm's width, else a conv's output width
+            for attr in ("normalized_shape", "num_features", "out_channels"):
+                v = getattr(m, attr, None)
+                if v is not None:
+                    return stems[-1], int(v[0] if isinstance(v, tuple | list) else v)
+        raise ValueError(f"backbone.film_stem: cannot tell the channel count of {self.config.model}'s stem")
 
     @torch.no_grad()
     def _probe_grid(self, size: int) -> tuple[int, tuple[int, int], bool]:

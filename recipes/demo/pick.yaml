@@ -10,6 +10,11 @@ defaults:
 
 horizon: 8
 
+backbone:
+  # FiLM on the stem's colour features too: without it most runs never learnt to read the
+  # instruction by step 1500 (docs/EVAL.md, "Run-to-run spread")
+  film_stem: true
+
 data:
   datasets:
     - root: outputs/demo/dataset

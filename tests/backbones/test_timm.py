@@ -278,3 +278,30 @@ def test_other_timm_families_and_film(model: str, stage: int | None) -> None:
     assert tuple(feats.tokens.shape) == (2, bb.num_tokens, bb.feature_dim) and n_img > 0
     red, blue = make_obs(2, instructions=(TASKS[0],) * 2), make_obs(2, instructions=(TASKS[1],) * 2)
     assert (bb.encode(red).tokens[:, :n_img] - bb.encode(blue).tokens[:, :n_img]).abs().max() > 1e-3
+
+
+def test_film_stem_conditions_the_stem_and_keeps_stage_keys() -> None:
+    """``film_stem`` adds one FiLM after the stem (appended, so older policies' film.0..n-1 keys still
+    load); it needs a net with a stem and FiLM switched on, and says which key is wrong otherwise."""
+    kw = dict(preset="demo", image_size=32)  # test_convnext: stem (4x4 patchify + norm), then stages
+    plain, stem = make_backbone(**kw), make_backbone(**kw, film_stem=True)
+    n = len(plain.film or [])
+    assert len(stem.film or []) == n + 1 and stem.film[-1].channels == 24  # test_convnext's stem width
+    missing, unexpected = stem.load_state_dict(plain.state_dict(), strict=False)
+    assert unexpected == [] and sorted(missing) == [f"film.{n}.proj.bias", f"film.{n}.proj.weight"]
+
+    stem.fit_text(TASKS)
+    stem.eval()
+    with torch.no_grad():  # only the stem's FiLM conditions: the stages' stay at identity
+        stem.film[-1].proj.weight.copy_(torch.randn(stem.film[-1].proj.weight.shape) * 0.5)
+    n_img = stem.preprocessing.image_tokens
+    red, blue = make_obs(2, instructions=(TASKS[0],) * 2), make_obs(2, instructions=(TASKS[1],) * 2)
+    diff = stem.encode(red).tokens[:, : 2 * n_img] - stem.encode(blue).tokens[:, : 2 * n_img]
+    assert diff.abs().max() > 1e-3
+    stem.encode(red).tokens.square().mean().backward()
+    assert stem.film[-1].proj.weight.grad.abs().sum() > 0
+
+    # test_resnet: its first feature stage (act1) is the stem, already conditioned: nothing added
+    assert len(make_backbone(film_stem=True).film or []) == len(make_backbone().film or [])
+    with pytest.raises(ValueError, match="film_stem needs backbone.film"):
+        make_backbone(**kw, film=False, film_stem=True)
