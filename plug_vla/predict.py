@@ -70,6 +70,7 @@ def predict_frames(
     real = ~target.is_pad.numpy()  # steps inside the episode
     err = np.abs(pred - truth)[real]
     norm_err = (chunk.actions.float().cpu() - target.actions.float()).abs()[torch.as_tensor(real)]
+    other = _other_instruction_error(policy, obs, target, real, list(meta.tasks.index), seed)
     return {
         "policy_dir": str(policy_dir),
         "dataset": str(root),
@@ -79,8 +80,31 @@ def predict_frames(
         "finite": bool(np.isfinite(pred).all()),
         "l1_raw": float(err.mean()),
         "l1_normalized": float(norm_err.mean()),
+        **other,
         "first_chunk": pred[0].round(5).tolist(),
     }
+
+
+def _other_instruction_error(
+    policy: Any, obs: Any, target: Any, real: np.ndarray, tasks: list[str], seed: int
+) -> dict[str, float]:
+    """The same frames told another of the dataset's instructions: does the policy read the text?
+
+    A policy that ignores the instruction gives the same error both ways (ratio ~1); one that reads
+    it misses by far more when told another task whose actions differ (the demo: 4x). Empty when
+    the dataset has one instruction.
+    """
+    import dataclasses
+
+    import torch
+
+    if len(tasks) < 2:
+        return {}
+    swapped = [tasks[(tasks.index(t) + 1) % len(tasks)] if t in tasks else tasks[0] for t in obs.instruction]
+    torch.manual_seed(seed)
+    chunk = policy.predict_chunk(dataclasses.replace(obs, instruction=tuple(swapped)))
+    err = (chunk.actions.float().cpu() - target.actions.float()).abs()[torch.as_tensor(real)]
+    return {"l1_normalized_other_instruction": float(err.mean())}
 
 
 def cmd_predict(args: argparse.Namespace) -> int:

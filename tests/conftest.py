@@ -73,11 +73,11 @@ def run_py(code: str, site: Path | None = None, env: dict[str, str] | None = Non
 # -- one generated dataset and one trained demo policy per test session ---------------------------
 
 # The trained demo policy that tests share (server parity, eval, resume): the README demo's data and
-# training budget (~9 minutes of a CI run on 2 cores). Identical runs of it land between 38% and
-# 100% held-out (CPU training is not bit-reproducible; docs/EVAL.md), so the success check in
-# tests/serve/test_trained_parity.py asks for a quarter of its 12 seeds; see docs/TESTING.md.
+# training budget (~9 minutes of a CI run on 2 cores). CPU training is not bit-reproducible, so each
+# session trains a fresh draw (docs/EVAL.md, "Run-to-run spread"); tests/serve/test_trained_parity.py
+# asks for half of its 12 seeds and a gap to the other-instruction control; see docs/TESTING.md.
 DEMO_TEST_EPISODES = 300  # the demo's recording: 150 scenes x both instructions, ~3700 frames
-DEMO_TEST_STEPS = 1500  # the recipe's own budget (700 steps measured 36% held-out, 1500: 38-100%)
+DEMO_TEST_STEPS = 1500  # the recipe's own budget
 
 
 def _cache_dir(tmp_path_factory: pytest.TempPathFactory, name: str) -> Path:

@@ -23,6 +23,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from plug_vla.recipes import GROUPS, compose_recipe, list_recipes, resolve
@@ -363,6 +364,11 @@ def test_train_two_steps_and_infer_once(
         emb = _embodiment(cfg)
         assert out["action_shape"] == [2, saved["head"]["horizon"], emb.raw_action_dim]
         assert out["finite"]
+        from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+        n_tasks = LeRobotDatasetMetadata("local/x", root=str(dataset)).total_tasks
+        other = out.get("l1_normalized_other_instruction")  # the same frames told another task
+        assert (other is not None) == (n_tasks >= 2) and (other is None or np.isfinite(other)), (n_tasks, out)
 
 
 def test_epoch_based_schedule_spans_the_whole_run(tiny_demo_dataset: Path, tmp_path: Path) -> None:

@@ -1,12 +1,14 @@
 """The trained demo policy served by ``plug-vla serve`` and run in process: the same action at every
-step (within 1e-6), the same outcome in every episode, and the task solved on a quarter of the seeds
-or more. ``plug-vla eval --server`` runs the same full MuJoCo episodes through the server and agrees.
-Episodes replan as the demo recipe evaluates (``eval.replan_every``, 4 of the 8 actions).
+step (within 1e-6), the same outcome in every episode, the task solved on half the seeds or more,
+and far less often when the policy is told the scene's other cube. ``plug-vla eval --server`` runs
+the same full MuJoCo episodes through the server and agrees. Episodes replan as the demo recipe
+evaluates (``eval.replan_every``, 4 of the 8 actions).
 
-Why a quarter: the same recipe on the same recording lands anywhere from 38% to 100% held-out
-(docs/EVAL.md: CPU training is not bit-reproducible, and 1500 steps of it amplify the last-bit
-differences), and on these 12 seeds its weakest measured policies solve 7/12. An untrained or
-vision-blind policy solves none (the demo's blank-camera and other-instruction controls: 0%).
+Why these bars: CPU training is not bit-reproducible, so the suite's policy is a fresh draw each
+run (docs/EVAL.md, "Run-to-run spread"). Without the stem FiLM most draws never learnt to read the
+instruction (38-50% held-out, the same with the other instruction); on these 12 seeds such a policy
+solves 7/12 both ways, so it passes a success bar alone but fails the gap (4 episodes). With it,
+the measured draws solve 100% held-out and 0% told the other cube.
 
 Uses tests/conftest.py's session ``demo_policy_dir`` (the demo recipe trained once per session).
 """
@@ -27,7 +29,8 @@ from tests.serve.conftest import ServeProcess, start_serve
 
 EPISODES = 12
 SEED0 = 1_000_000  # plug-vla eval's default first seed: the CLI run below plays the same episodes
-MIN_SUCCESS = 0.25
+MIN_SUCCESS = 0.5
+MIN_GAP = 4  # episodes won with the true instruction minus with the other one
 
 
 @pytest.fixture(scope="module")
@@ -105,9 +108,30 @@ def test_trained_policy_same_actions_and_outcomes_through_the_server(
         assert rec_r.success == rec_l.success and rec_r.subtasks == rec_l.subtasks
 
 
-def test_trained_policy_reaches_the_success_bar(in_process: list[tuple[Any, np.ndarray]]) -> None:
-    wins = [rec.success for rec, _ in in_process]
-    assert np.mean(wins) >= MIN_SUCCESS, f"trained demo policy: {sum(wins)}/{len(wins)} episodes"
+def test_trained_policy_reaches_the_success_bar_and_reads_the_instruction(
+    trained_policy: Any, in_process: list[tuple[Any, np.ndarray]]
+) -> None:
+    """Success on half the seeds, and far less when told the scene's other cube: a policy blind to
+    the instruction picks either cube, so it scores about the same both ways (38-50% each)."""
+    from plug_vla.evaluate import PolicyActor, make_sim, other_instruction, run_episode
+
+    wins = sum(rec.success for rec, _ in in_process)
+    env = make_sim(_sim_node(trained_policy))
+    try:
+        told_other = sum(
+            run_episode(
+                env, PolicyActor(trained_policy, _replan(trained_policy), instruction_for=other_instruction),
+                seed=rec.seed, task=rec.task,
+            ).success
+            for rec, _ in in_process
+        )
+    finally:
+        env.close()
+    assert wins >= MIN_SUCCESS * EPISODES, f"trained demo policy: {wins}/{EPISODES} episodes"
+    assert wins - told_other >= MIN_GAP, (
+        f"the policy does not read the instruction: {wins}/{EPISODES} told the named cube, "
+        f"{told_other}/{EPISODES} told the other one"
+    )
 
 
 def _served(server: ServeProcess) -> int:
