@@ -250,7 +250,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         replan = (policy.meta.recipe.get("eval") or {}).get("replan_every")
     replan = int(replan) if replan else None
     if policy is not None:
-        k = int(replan) if replan else policy.head.horizon
+        k = replan or policy.head.horizon
         src = "replan_every=" if "replan_every" in opts else "the recipe's eval.replan_every" if replan else "the chunk"
         print(f"replanning every {k} of the {policy.head.horizon} actions of a chunk ({src})")
     if args.server:
