@@ -69,7 +69,7 @@ def predict_frames(
     truth = emb.decode(ActionChunk(target.actions), state_raw)
     real = ~target.is_pad.numpy()  # steps inside the episode
     err = np.abs(pred - truth)[real]
-    norm_err = (chunk.actions.float().cpu() - target.actions.float()).abs()[torch.as_tensor(real)]
+    norm_err = _normalized_l1(chunk, target, real)
     other = _other_instruction_error(policy, obs, target, real, list(meta.tasks.index), seed)
     return {
         "policy_dir": str(policy_dir),
@@ -79,7 +79,7 @@ def predict_frames(
         "action_shape": list(pred.shape),
         "finite": bool(np.isfinite(pred).all()),
         "l1_raw": float(err.mean()),
-        "l1_normalized": float(norm_err.mean()),
+        "l1_normalized": norm_err,
         **other,
         "first_chunk": pred[0].round(5).tolist(),
     }
@@ -103,8 +103,14 @@ def _other_instruction_error(
     swapped = [tasks[(tasks.index(t) + 1) % len(tasks)] if t in tasks else tasks[0] for t in obs.instruction]
     torch.manual_seed(seed)
     chunk = policy.predict_chunk(dataclasses.replace(obs, instruction=tuple(swapped)))
-    err = (chunk.actions.float().cpu() - target.actions.float()).abs()[torch.as_tensor(real)]
-    return {"l1_normalized_other_instruction": float(err.mean())}
+    return {"l1_normalized_other_instruction": _normalized_l1(chunk, target, real)}
+
+
+def _normalized_l1(chunk: Any, target: Any, real: np.ndarray) -> float:
+    """Mean |predicted - recorded| in the policy's normalized action space, steps inside the episode."""
+    import torch
+
+    return float((chunk.actions.float().cpu() - target.actions.float()).abs()[torch.as_tensor(real)].mean())
 
 
 def cmd_predict(args: argparse.Namespace) -> int:

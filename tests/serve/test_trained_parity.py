@@ -113,18 +113,13 @@ def test_trained_policy_reaches_the_success_bar_and_reads_the_instruction(
 ) -> None:
     """Success on half the seeds, and far less when told the scene's other cube: a policy blind to
     the instruction picks either cube, so it scores about the same both ways (38-50% each)."""
-    from plug_vla.evaluate import PolicyActor, make_sim, other_instruction, run_episode
+    from plug_vla.evaluate import build_actor, make_sim, run_episode
 
     wins = sum(rec.success for rec, _ in in_process)
     env = make_sim(_sim_node(trained_policy))
     try:
-        told_other = sum(
-            run_episode(
-                env, PolicyActor(trained_policy, _replan(trained_policy), instruction_for=other_instruction),
-                seed=rec.seed, task=rec.task,
-            ).success
-            for rec, _ in in_process
-        )
+        actor = build_actor("other_instruction", trained_policy, env, _replan(trained_policy))  # eval's control
+        told_other = sum(run_episode(env, actor, seed=rec.seed, task=rec.task).success for rec, _ in in_process)
     finally:
         env.close()
     assert wins >= MIN_SUCCESS * EPISODES, f"trained demo policy: {wins}/{EPISODES} episodes"
