@@ -25,6 +25,7 @@ import sys
 import tempfile
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +49,13 @@ def main() -> int:
         default="eager,graph,compile_graph,compile,stage_graph,policy",
         help="policy (VLAPolicy.predict_action), eager (engine), graph (+ one CUDA graph per chunk), compile "
         "(each layer function compiled), compile_graph (both), stage (each stage compiled as one graph: "
-        "compile_scope='stage'; eager on the CPU), stage_graph (stage + CUDA graph)",
+        "compile_scope='stage'; eager on the CPU), stage_graph (stage + CUDA graph); compile_at, stage_at "
+        "and their _graph forms: the same with inductor's max-autotune-no-cudagraphs mode",
+    )
+    ap.add_argument(
+        "--profile",
+        default="",
+        help="graphed variants to profile (e.g. stage_graph): kernels per stage and their device time",
     )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -62,7 +69,7 @@ def main() -> int:
     low = torch.bfloat16 if dev.type == "cuda" else torch.float32
     lowname = "bf16" if low == torch.bfloat16 else "fp32"
     if dev.type != "cuda":
-        variants = [v for v in variants if v in ("policy", "eager", "stage")]
+        variants = [v for v in variants if v in ("policy", "eager", "stage", "stage_at")]
     torch.backends.cuda.matmul.allow_tf32 = False
     torch.backends.cudnn.allow_tf32 = False
     res: dict[str, Any] = {"meta": C.versions(), "config": {}, "parity": {}, "runs": []}
@@ -167,7 +174,18 @@ def main() -> int:
         )
 
     n_final = iters if tiny else max(iters, 200)
-    ec, compile_s, es, stage_s = None, 0.0, None, 0.0
+    engines: dict[str, tuple[Any, float]] = {}  # engine kind -> (engine, build + compile seconds)
+    profiles = set(args.profile.split(",")) - {""}
+
+    def engine(kind: str) -> tuple[Any, float]:
+        """Built and compiled once per kind (its first call compiles), shared by its variants."""
+        if kind not in engines:
+            t = time.perf_counter()
+            e = SmolVLAEngine(ours, dtype=low, **ENGINE_KINDS[kind](dev.type == "cuda"))
+            call(e)(0)
+            engines[kind] = (e, time.perf_counter() - t)
+            log(f"engine {kind}: built and compiled in {engines[kind][1]:.1f} s")
+        return engines[kind]
 
     def graphed(engine: Any, name: str, **extra: Any) -> None:
         """Capture the chunk, time replays, split it by stage, re-check parity on the final path."""
@@ -175,7 +193,8 @@ def main() -> int:
         engine.capture()
         cap = time.perf_counter() - t
         host, ev = C.time_calls(call(engine), warm, n_final)
-        split = graph_split(engine, max(20, iters // 2))
+        gv, gp = engine.capture(stop="vision"), engine.capture(stop="prefix")
+        split = graph_split((gv, gp, engine.graph), max(20, iters // 2))
         chk = [
             C.rel(
                 engine.predict(
@@ -185,7 +204,16 @@ def main() -> int:
             )
             for i in range(2)
         ]
-        record(name, host, ev, capture_s=cap, **extra, **split, final_bf16_vs_lerobot_fp32=max(chk))
+        r = record(name, host, ev, capture_s=cap, **extra, **split, final_bf16_vs_lerobot_fp32=max(chk))
+        if name.removeprefix("ours_engine_") in profiles:
+            try:
+                r["profile"] = profile_graphs(
+                    {"vision": gv, "vision+prefix": gp, "chunk": engine.graph}, out, name
+                )
+                log(f"[{name}] kernels per graph", json.dumps(r["profile"]["stages"]))
+            except Exception as e:  # noqa: BLE001
+                log(f"!! profile of {name} failed: {e!r}")
+            save()
 
     for v in variants:
         if C.time_left() < C.min_left(90):
@@ -203,34 +231,18 @@ def main() -> int:
                     e16.capture()
                 host, ev = C.time_calls(call(e16), warm, iters)
                 record(f"ours_engine_{v}", host, ev)
-            elif v in ("compile", "compile_graph"):
-                if ec is None:
-                    t = time.perf_counter()
-                    ec = SmolVLAEngine(ours, dtype=low, compile=True)
-                    call(ec)(0)
-                    compile_s = time.perf_counter() - t
-                    log(f"compiled in {compile_s:.1f} s")
-                if v == "compile":  # compiled layers, no CUDA graph (set aside if one was captured)
-                    graph, ec.graph = ec.graph, None
-                    host, ev = C.time_calls(call(ec), warm, iters)
-                    ec.graph = graph
-                    record("ours_engine_compile", host, ev, compile_s=compile_s)
-                    continue
-                graphed(ec, "ours_engine_compile_graph", compile_s=compile_s)
-            elif v in ("stage", "stage_graph"):
-                if es is None:
-                    t = time.perf_counter()
-                    es = SmolVLAEngine(ours, dtype=low, compile=dev.type == "cuda", compile_scope="stage")
-                    call(es)(0)
-                    stage_s = time.perf_counter() - t
-                    log(f"stage-compiled in {stage_s:.1f} s")
-                if v == "stage":  # no CUDA graph (set aside if one was captured)
-                    graph, es.graph = es.graph, None
-                    host, ev = C.time_calls(call(es), warm, iters)
-                    es.graph = graph
-                    record("ours_engine_stage", host, ev, compile_s=stage_s)
-                else:
-                    graphed(es, "ours_engine_stage_graph", compile_s=stage_s)
+            elif v.removesuffix("_graph") in ENGINE_KINDS:
+                kind = v.removesuffix("_graph")
+                eng, built_s = engine(kind)
+                if v.endswith("_graph"):
+                    graphed(eng, f"ours_engine_{v}", compile_s=built_s)
+                else:  # compiled, no CUDA graph (set aside if one was captured)
+                    graph, eng.graph = eng.graph, None
+                    host, ev = C.time_calls(call(eng), warm, iters)
+                    eng.graph = graph
+                    record(f"ours_engine_{v}", host, ev, compile_s=built_s)
+            else:
+                raise ValueError(f"unknown variant {v!r}")
         except Exception as e:  # noqa: BLE001
             log(f"!! variant {v} failed: {e!r}")
             res["runs"].append({"name": v, "error": repr(e), "tb": traceback.format_exc()[-3000:]})
@@ -273,16 +285,66 @@ def main() -> int:
     return 0 if res["parity"]["pass"] else 1
 
 
-def graph_split(engine: Any, n: int) -> dict[str, float]:
+def graph_split(graphs: tuple[Any, Any, Any], n: int) -> dict[str, float]:
     """Device time of the captured full graph and of graphs stopping after vision / after the prefix."""
-    gv, gp = engine.capture(stop="vision"), engine.capture(stop="prefix")
 
     def t(graph: Any) -> float:
         _, ev = C.time_calls(lambda i: graph.replay(), 3, n)
         return C.pct(ev, 0.5)
 
-    tv, tp, ta = t(gv), t(gp), t(engine.graph)
+    tv, tp, ta = (t(g) for g in graphs)
     return {"vision_ms": tv, "prefix_ms": tp - tv, "denoise_ms": ta - tp, "graph_replay_ms": ta}
+
+
+MAX_AUTOTUNE = "max-autotune-no-cudagraphs"  # the chunk's own CUDA graph stands in for inductor's
+# engine kinds a variant names (``<kind>`` compiled, ``<kind>_graph`` compiled + one CUDA graph);
+# each maps "on a GPU?" to SmolVLAEngine's keyword arguments (no inductor on the CI CPU)
+ENGINE_KINDS: dict[str, Callable[[bool], dict[str, Any]]] = {
+    "compile": lambda gpu: {"compile": True},
+    "stage": lambda gpu: {"compile": gpu, "compile_scope": "stage"},
+    "compile_at": lambda gpu: {"compile": True, "compile_mode": MAX_AUTOTUNE},
+    "stage_at": lambda gpu: {"compile": gpu, "compile_scope": "stage", "compile_mode": MAX_AUTOTUNE},
+}
+
+
+def profile_graphs(graphs: dict[str, Any], out: Path, name: str, reps: int = 5) -> dict[str, Any]:
+    """Kernels each captured graph launches and their device time (torch.profiler over ``reps``
+    replays): the number of kernels and their mean length say whether a stage is bound by launch
+    latency or by the work in its kernels. Writes ``profile_<name>.txt`` (kernels by device time)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cuda = torch.cuda.is_available()
+    acts = [ProfilerActivity.CUDA] if cuda else [ProfilerActivity.CPU]
+    stages: dict[str, Any] = {}
+    tables = []
+    for stage, graph in graphs.items():
+        graph.replay()
+        C.sync()
+        with profile(activities=acts) as prof:
+            for _ in range(reps):
+                graph.replay()
+            C.sync()
+        kind = torch.autograd.DeviceType.CUDA if cuda else torch.autograd.DeviceType.CPU
+        evs = [e for e in prof.events() if e.device_type == kind]
+        times = [float(getattr(e, "device_time", 0.0) if cuda else e.cpu_time) for e in evs]
+        stages[stage] = {
+            "kernels": round(len(evs) / reps, 1),
+            "busy_ms": round(sum(times) / reps / 1e3, 3),
+            "mean_kernel_us": round(sum(times) / max(len(evs), 1), 2),
+        }
+        sort = "self_cuda_time_total" if cuda else "self_cpu_time_total"
+        tables.append(
+            f"== {stage} ({reps} replays)\n" + prof.key_averages().table(sort_by=sort, row_limit=25)
+        )
+    if "vision+prefix" in stages and "chunk" in stages:
+        stages["denoise"] = {
+            k: round(stages["chunk"][k] - stages["vision+prefix"][k], 3) for k in ("kernels", "busy_ms")
+        }
+        n = stages["denoise"]["kernels"]
+        stages["denoise"]["mean_kernel_us"] = round(stages["denoise"]["busy_ms"] * 1e3 / max(n, 1), 2)
+    path = out / f"profile_{name}.txt"
+    path.write_text(json.dumps(stages, indent=1) + "\n\n" + "\n\n".join(tables))
+    return {"stages": stages, "table": str(path)}
 
 
 def lerobot_split(policy: Any, pre: Any, x: dict[str, Any], warm: int, n: int) -> dict[str, float]:

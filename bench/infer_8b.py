@@ -36,7 +36,9 @@ read layer K/V (the recorder's ``ContextVar.get`` is a dynamo graph break in eve
 instruction-only inputs cached, the vision tower's per-image attention as one batched SDPA instead
 of a ``tolist`` split per block, index writes instead of boolean masks: no host sync in the tower
 or the LLM); ``static-graph``: ``graph`` plus that path's vision tower and LLM prefix each replayed
-as one CUDA graph (heads that read layer K/V excluded). A variant that fails is reported and skipped; compile items are aborted after ``--item-timeout-s``
+as one CUDA graph (heads that read layer K/V excluded); ``compile-static-graph``: ``static-graph``
+with compile-lm's compiled decoder layers and the static vision tower compiled as one graph, both
+then captured (the elementwise work between matmuls fused, launched from graphs). A variant that fails is reported and skipped; compile items are aborted after ``--item-timeout-s``
 and not started when they could run past ``--budget-s``.
 
 Floors: weight bytes read per chunk / 3.35 TB/s (H100 SXM HBM3) and FLOPs (counted by
@@ -82,7 +84,11 @@ from plug_vla.heads.gr00t import CategoryLinear, Gr00tHead  # noqa: E402
 from plug_vla.heads.oft import OFTHead  # noqa: E402
 from plug_vla.policy import VLAPolicy  # noqa: E402
 
-SYNC_COUNTED = ("static", "static-graph")  # host syncs counted for these too (eager always)
+SYNC_COUNTED = (
+    "static",
+    "static-graph",
+    "compile-static-graph",
+)  # host syncs counted for these too (eager always)
 COMPILE: dict[str, Any] = {"backend": "inductor", "lm_mode": "default"}  # set from the command line
 HBM_BW = 3.35e12  # bytes/s, H100 SXM5 HBM3 (datasheet)
 BF16_PEAK = 989e12  # FLOP/s, H100 SXM5 dense bf16 (datasheet)
@@ -318,7 +324,7 @@ def wrap_head(head: nn.Module, variant: str, device: torch.device) -> Callable[[
     """Route the head's inner network through a CUDA graph or torch.compile; returns the undo."""
     if variant == "eager":
         return lambda: None
-    if variant in ("graph", "compile-lm", "static-graph"):
+    if variant in ("graph", "compile-lm", "static-graph", "compile-static-graph"):
         wrap: Callable[[Callable[..., Any]], Callable[..., Any]] = lambda f: GraphedCall(  # noqa: E731
             f, capture=device.type == "cuda"
         )
@@ -363,6 +369,14 @@ def static_prefix(
         bb.__dict__.pop("lm_static", None)
 
     return undo
+
+
+def compile_vision(bb: Qwen3VLBackbone) -> Callable[[], None]:
+    """torch.compile the static-path vision tower as one graph (its blocks unrolled: the elementwise
+    work between the matmuls fused); a later ``static_prefix(graphs=True)`` captures the result."""
+    kw = {"mode": COMPILE["lm_mode"]} if COMPILE["backend"] == "inductor" else {}
+    bb.vision_static = torch.compile(bb.vision_static, backend=COMPILE["backend"], dynamic=False, **kw)  # type: ignore[method-assign]
+    return lambda: bb.__dict__.pop("vision_static", None)
 
 
 def compile_lm(bb: Qwen3VLBackbone, head: nn.Module) -> Callable[[], None]:
@@ -723,10 +737,12 @@ class Runner:
             policy = VLAPolicy(bb, head, emb).to(self.device).eval()
             policy.requires_grad_(False)  # inference only (also keeps FlopCounterMode's module tracker quiet)
             undo = [wrap_head(head, variant, self.device)] if variant not in ("eager", "static") else []
-            if variant == "compile-lm":
+            if variant in ("compile-lm", "compile-static-graph"):
                 undo.append(compile_lm(bb, head))
-            if variant in ("static", "static-graph"):
-                undo.append(static_prefix(bb, head, variant == "static-graph", self.device))
+            if variant == "compile-static-graph":
+                undo.append(compile_vision(bb))
+            if variant in ("static", "static-graph", "compile-static-graph"):
+                undo.append(static_prefix(bb, head, variant != "static", self.device))
             probe = Probe(policy, self.device)
             raw = self.raw_obs()
             try:
@@ -826,7 +842,7 @@ class Runner:
         self.results["skipped"] = []
         for i, (ck, variant) in enumerate(plan):
             case = self.cases[ck]
-            compiles = variant in ("compile", "compile-lm")
+            compiles = variant.startswith("compile")
             est = (
                 a.item_timeout_s if compiles else ITEM_COST[case.head] + (5.0 if "graph" in variant else 0.0)
             )

@@ -9,7 +9,7 @@ arranged for speed:
   to a multiple of 8, state token] with a mask (the prefix does not see the state, the state sees
   the prefix), keeping each layer's K/V; the last layer computes only its K/V (nothing reads its
   output);
-- fused weights (q|k|v, gate|up, the expert's k|v), SDPA everywhere, the expert's prefix K/V (and
+- fused weights (q|k|v, gate|up, the expert's q|k|v), SDPA everywhere, the expert's prefix K/V (and
   their projections in cross layers) computed once per chunk;
 - each denoising step's time embedding and its share of the first time-MLP layer precomputed;
 - uint8 images, state normalization and action unnormalization on the device;
@@ -129,14 +129,15 @@ def llm_state_layer(
 
 
 def expert_joint(
-    x: Tensor, cos: Tensor, sin: Tensor, kp: Tensor, vp: Tensor, mask: Tensor, n1w: Tensor, qw: Tensor,
-    kvw: Tensor, ow: Tensor, n2w: Tensor, guw: Tensor, dw: Tensor, *, heads: int, kvh: int, hd: int, eps: float,
+    x: Tensor, cos: Tensor, sin: Tensor, kp: Tensor, vp: Tensor, mask: Tensor, n1w: Tensor, qkvw: Tensor,
+    ow: Tensor, n2w: Tensor, guw: Tensor, dw: Tensor, *, heads: int, kvh: int, hd: int, eps: float,
 ) -> Tensor:  # fmt: skip
     """Expert layer attending to [the backbone layer's own K/V (expanded), the action tokens' K/V]."""
     b, n, _ = x.shape
-    h = rms(x, n1w, eps)
-    q = apply_rope(F.linear(h, qw).view(b, n, heads, hd).transpose(1, 2), cos, sin)
-    k, v = F.linear(h, kvw).view(b, n, 2, kvh, hd).permute(2, 0, 3, 1, 4)
+    q, k, v = F.linear(rms(x, n1w, eps), qkvw).split([heads * hd, kvh * hd, kvh * hd], -1)
+    q = apply_rope(q.reshape(b, n, heads, hd).transpose(1, 2), cos, sin)
+    k = k.reshape(b, n, kvh, hd).transpose(1, 2)
+    v = v.reshape(b, n, kvh, hd).transpose(1, 2)
     g = heads // kvh
     kk = torch.cat([kp, expand(apply_rope(k, cos, sin), g)], 2)
     vv = torch.cat([vp, expand(v, g)], 2)
@@ -257,7 +258,9 @@ class SmolVLAEngine:
     ``compile`` wraps each layer function in ``torch.compile`` (True: all; or some of ``PARTS``);
     ``compile_scope="stage"`` compiles each stage instead (the vision tower, the LLM over the prefix,
     one velocity evaluation) as one graph, so inductor fuses across layer boundaries and a chunk
-    launches fewer kernels (the layers are unrolled: longer compiles). ``predict`` takes host numpy
+    launches fewer kernels (the layers are unrolled: longer compiles). ``compile_mode`` is inductor's
+    mode (e.g. ``max-autotune-no-cudagraphs``: Triton GEMM templates tried beside cuBLAS, with the
+    pointwise work after a matmul fused into it; the chunk's own CUDA graph replaces inductor's). ``predict`` takes host numpy
     images (H, W, 3) or (3, H, W) uint8, the raw state and the instruction, and returns host
     numpy actions (H, raw action dim); ``capture()`` records it as one CUDA graph.
     """
@@ -270,6 +273,7 @@ class SmolVLAEngine:
         compile: bool | Iterable[str] = False,
         compile_scope: str = "layer",
         compile_backend: str = "inductor",
+        compile_mode: str | None = None,
         text_len: int | None = None,
     ) -> None:
         from plug_vla.backbones.smolvlm import SmolVLMBackbone
@@ -315,7 +319,7 @@ class SmolVLAEngine:
             )
         if compile_scope not in ("layer", "stage"):
             raise ValueError(f"compile_scope must be 'layer' or 'stage', got {compile_scope!r}")
-        self.scope, self.backend = compile_scope, compile_backend
+        self.scope, self.backend, self.mode = compile_scope, compile_backend, compile_mode
         self._functions(compile)
         self._pack_cache: dict[tuple[Any, ...], tuple[Any, Tensor]] = {}
         self.refresh()
@@ -336,11 +340,13 @@ class SmolVLAEngine:
                 if hasattr(cfg, name):
                     setattr(cfg, name, max(getattr(cfg, name), 64))
 
+        mode = {"mode": self.mode} if self.mode and self.backend == "inductor" else {}
+
         def bind(part: str, fn: Callable[..., Any], **kw: Any) -> Callable[..., Any]:
             # compile the module-level function itself: its code object keys the compile cache, and
             # the constant keyword arguments become guards
             f = (
-                torch.compile(fn, dynamic=False, fullgraph=True, backend=self.backend)
+                torch.compile(fn, dynamic=False, fullgraph=True, backend=self.backend, **mode)
                 if part in parts
                 else fn
             )
@@ -451,7 +457,7 @@ class SmolVLAEngine:
                 c(L.mlp.down.weight),
             )
             if L.kind == "joint":
-                exp.append((c(L.norm1.weight), c(L.q.weight), c(L.k.weight, L.v.weight), *common))
+                exp.append((c(L.norm1.weight), c(L.q.weight, L.k.weight, L.v.weight), *common))
             else:
                 exp.append((c(L.norm1.weight), c(L.q.weight), *common))
         p["exp"] = exp
