@@ -284,7 +284,21 @@ def main() -> int:
         for mode in modes:
             trainable = set_trainable_ours(ours, mode)
             ours.train()
-            for b in full_batches if mode == "full" else ours_batches:
+            sizes = full_batches if mode == "full" else ours_batches
+            if kind == "graph" and sizes and C.time_left() >= C.min_left(60):
+                try:
+                    chk = graph_vs_eager(eng, ours, lcfg, mode, sizes[0], img, dev)
+                    res.setdefault("graph_vs_eager", {})[f"{name} {mode} B={sizes[0]}"] = chk
+                    log(f"[{name}] {mode} B={sizes[0]} graph vs eager over {chk['steps']} steps: loss max rel "
+                        f"{chk['loss_max_rel']:.2e}, end weights differ by {chk['weights_diff_rel_to_update']:.2e} "
+                        "of the update")  # fmt: skip
+                except Exception as e:  # noqa: BLE001
+                    log(f"!! {name} {mode}: graph vs eager check failed: {e!r}")
+                    res.setdefault("graph_vs_eager", {})[f"{name} {mode}"] = {"error": repr(e)}
+                save()
+                if cuda:
+                    torch.cuda.empty_cache()
+            for b in sizes:
                 if C.time_left() < C.min_left(60):
                     log(
                         f"!! skipping {name} {mode} B={b}: {C.time_left():.0f} s left before the call's deadline"
@@ -415,6 +429,63 @@ def steps_ours(
     p_fed, p_res = C.pct(ms, 0.5), C.pct(ms_res, 0.5)
     return {"ms": ms, "first_step_s": first_s, "resident_step_ms": p_res,
             "data_wait_fraction": max(0.0, (p_fed - p_res) / p_fed)}  # fmt: skip
+
+
+def graph_vs_eager(
+    engine: Any, ours: Any, lcfg: Any, mode: str, b: int, img: int, dev: torch.device, n: int = 4
+) -> dict[str, Any]:
+    """The same ``n`` steps (same batches, noise and time, fresh AdamW each) eagerly and replayed as
+    one CUDA graph, from the same weights: their losses and the trained weights they end at. Says
+    whether the timed graph computes the step it claims to (forward, backward, clip, update). The
+    weights are put back afterwards."""
+    from plug_vla.accel.graphed import GraphedTrainStep
+
+    cuda = dev.type == "cuda"
+    trained = [p for p in ours.parameters() if p.requires_grad]
+    saved = [p.detach().clone() for p in trained]
+    rng = np.random.default_rng(11)
+    g = torch.Generator(device=dev).manual_seed(3)
+    hc = engine.head.config
+    data = []
+    for _ in range(n):
+        d = {k: v.to(dev) for k, v in host_batch(engine, b, img, rng, False).items()}
+        d["noise"] = torch.randn(b, engine.horizon, engine.a_dim, device=dev, generator=g)
+        u = torch.rand(b, device=dev, generator=g)  # any fixed time in [time_min, 1] will do
+        d["time"] = u * (1.0 - hc.time_min) + hc.time_min
+        data.append(d)
+
+    def loss_fn(d: dict[str, torch.Tensor]) -> torch.Tensor:
+        return engine.loss(d["images"], d["cmask"], d["ids"], d["tmask"], d["state"], d["actions"], d["is_pad"],
+                           full=mode == "full", noise=d["noise"], time=d["time"])  # fmt: skip
+
+    def run(graph: bool) -> tuple[list[float], list[torch.Tensor]]:
+        with torch.no_grad():
+            for p, v in zip(trained, saved, strict=True):
+                p.copy_(v)
+        opt = adamw(trained, lcfg, fused=cuda, capturable=graph and cuda)
+        step = GraphedTrainStep(loss_fn, trained, opt, clip_norm=lcfg.optimizer_grad_clip_norm,
+                                enabled=graph and cuda)  # fmt: skip
+        losses = [float(step(d)) for d in data]
+        ours.zero_grad(set_to_none=True)
+        return losses, [p.detach().clone() for p in trained]
+
+    try:
+        le, pe = run(False)
+        lg, pg = run(True)
+    finally:
+        with torch.no_grad():
+            for p, v in zip(trained, saved, strict=True):
+                p.copy_(v)
+    moved = sum(float((a.float() - s.float()).norm() ** 2) for a, s in zip(pe, saved, strict=True)) ** 0.5
+    diff = sum(float((a.float() - c.float()).norm() ** 2) for a, c in zip(pe, pg, strict=True)) ** 0.5
+    return {
+        "steps": n,
+        "loss_eager": le,
+        "loss_graph": lg,
+        "loss_max_rel": max(abs(x - y) / max(abs(x), 1e-12) for x, y in zip(le, lg, strict=True)),
+        "update_norm_eager": moved,  # how far n eager steps moved the weights
+        "weights_diff_rel_to_update": diff / max(moved, 1e-30),  # graph's end point vs eager's
+    }
 
 
 def C_norm(policy: Any, key: str, x: torch.Tensor) -> torch.Tensor:  # noqa: N802

@@ -51,3 +51,11 @@ def test_train_tiny(tmp_path: Path) -> None:
         assert r["samples_per_s"] > 0 and math.isfinite(r["mfu_798"])
     assert rows[("ours_eager", "expert")]["loader"]["samples_per_s"] > 0
     assert 0.0 <= rows[("ours_graph@stage", "expert")]["data_wait_fraction"] <= 1.0
+    # the graph-vs-eager trajectory check ran per mode; on the CPU both paths are the eager step, so
+    # they must agree exactly, and the steps must have moved the weights (else the check says nothing)
+    chk = res["graph_vs_eager"]
+    assert set(chk) == {f"ours_graph@stage {m} B=2" for m in ("expert", "full")}, chk
+    for c in chk.values():
+        assert c["steps"] == 4 and len(c["loss_graph"]) == 4
+        assert c["loss_max_rel"] == 0.0 and c["weights_diff_rel_to_update"] == 0.0
+        assert c["update_norm_eager"] > 0
