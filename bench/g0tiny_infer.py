@@ -50,7 +50,8 @@ def main() -> int:
         help="policy (VLAPolicy.predict_action), eager (engine), graph (+ one CUDA graph per chunk), compile "
         "(each layer function compiled), compile_graph (both), stage (each stage compiled as one graph: "
         "compile_scope='stage'; eager on the CPU), stage_graph (stage + CUDA graph); compile_at, stage_at "
-        "and their _graph forms: the same with inductor's max-autotune-no-cudagraphs mode",
+        "and their _graph forms: the same with inductor's max-autotune-no-cudagraphs mode; stage_math, "
+        "stage_eff (+ _graph): stage with the expert's attention on SDPA's math / memory-efficient kernel",
     )
     ap.add_argument(
         "--profile",
@@ -69,7 +70,7 @@ def main() -> int:
     low = torch.bfloat16 if dev.type == "cuda" else torch.float32
     lowname = "bf16" if low == torch.bfloat16 else "fp32"
     if dev.type != "cuda":
-        variants = [v for v in variants if v in ("policy", "eager", "stage", "stage_at")]
+        variants = [v for v in variants if v in ("policy", "eager", "stage", "stage_at", "stage_math")]
     torch.backends.cuda.matmul.allow_tf32 = False
     torch.backends.cudnn.allow_tf32 = False
     res: dict[str, Any] = {"meta": C.versions(), "config": {}, "parity": {}, "runs": []}
@@ -304,6 +305,9 @@ ENGINE_KINDS: dict[str, Callable[[bool], dict[str, Any]]] = {
     "stage": lambda gpu: {"compile": gpu, "compile_scope": "stage"},
     "compile_at": lambda gpu: {"compile": True, "compile_mode": MAX_AUTOTUNE},
     "stage_at": lambda gpu: {"compile": gpu, "compile_scope": "stage", "compile_mode": MAX_AUTOTUNE},
+    # the denoising loop's attention off cuDNN (9.4 us + a memset per call at 32 query rows)
+    "stage_math": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_attention": ("math",)},
+    "stage_eff": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_attention": ("efficient",)},
 }
 
 

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from plug_vla.backbones.hf_vlm import resize_images
 from plug_vla.contracts import ContractError
@@ -60,6 +61,23 @@ def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
     xf = x.float()
     x1, x2 = xf[..., :d], xf[..., d:]
     return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], -1).to(x.dtype)
+
+
+SDPA_BACKENDS = {
+    "math": SDPBackend.MATH,
+    "flash": SDPBackend.FLASH_ATTENTION,
+    "efficient": SDPBackend.EFFICIENT_ATTENTION,
+    "cudnn": SDPBackend.CUDNN_ATTENTION,
+}
+
+
+def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor, backends: tuple[str, ...] = ()) -> Tensor:
+    """SDPA, restricted to ``backends`` (names of ``SDPA_BACKENDS``) when given: at 32 query rows the
+    default (cuDNN on Hopper) costs more around the kernel than in it (bench/NOTES.md)."""
+    if not backends:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    with sdpa_kernel([SDPA_BACKENDS[b] for b in backends]):
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
 
 def expand(x: Tensor, groups: int) -> Tensor:
@@ -131,6 +149,7 @@ def llm_state_layer(
 def expert_joint(
     x: Tensor, cos: Tensor, sin: Tensor, kp: Tensor, vp: Tensor, mask: Tensor, n1w: Tensor, qkvw: Tensor,
     ow: Tensor, n2w: Tensor, guw: Tensor, dw: Tensor, *, heads: int, kvh: int, hd: int, eps: float,
+    attn: tuple[str, ...] = (),
 ) -> Tensor:  # fmt: skip
     """Expert layer attending to [the backbone layer's own K/V (expanded), the action tokens' K/V]."""
     b, n, _ = x.shape
@@ -141,7 +160,7 @@ def expert_joint(
     g = heads // kvh
     kk = torch.cat([kp, expand(apply_rope(k, cos, sin), g)], 2)
     vv = torch.cat([vp, expand(v, g)], 2)
-    o = F.scaled_dot_product_attention(q, kk, vv, attn_mask=mask)
+    o = attend(q, kk, vv, mask, attn)
     x = x + F.linear(o.transpose(1, 2).reshape(b, n, heads * hd), ow)
     gate, up = F.linear(rms(x, n2w, eps), guw).chunk(2, -1)
     return x + F.linear(F.silu(gate) * up, dw)
@@ -150,11 +169,12 @@ def expert_joint(
 def expert_cross(
     x: Tensor, cos: Tensor, sin: Tensor, kc: Tensor, vc: Tensor, mask: Tensor, n1w: Tensor, qw: Tensor,
     ow: Tensor, n2w: Tensor, guw: Tensor, dw: Tensor, *, heads: int, hd: int, eps: float,
+    attn: tuple[str, ...] = (),
 ) -> Tensor:  # fmt: skip
     """Expert layer cross-attending to its projected (and expanded) prefix K/V."""
     b, n, _ = x.shape
     q = apply_rope(F.linear(rms(x, n1w, eps), qw).view(b, n, heads, hd).transpose(1, 2), cos, sin)
-    o = F.scaled_dot_product_attention(q, kc, vc, attn_mask=mask)
+    o = attend(q, kc, vc, mask, attn)
     x = x + F.linear(o.transpose(1, 2).reshape(b, n, heads * hd), ow)
     gate, up = F.linear(rms(x, n2w, eps), guw).chunk(2, -1)
     return x + F.linear(F.silu(gate) * up, dw)
@@ -260,7 +280,9 @@ class SmolVLAEngine:
     one velocity evaluation) as one graph, so inductor fuses across layer boundaries and a chunk
     launches fewer kernels (the layers are unrolled: longer compiles). ``compile_mode`` is inductor's
     mode (e.g. ``max-autotune-no-cudagraphs``: Triton GEMM templates tried beside cuBLAS, with the
-    pointwise work after a matmul fused into it; the chunk's own CUDA graph replaces inductor's). ``predict`` takes host numpy
+    pointwise work after a matmul fused into it; the chunk's own CUDA graph replaces inductor's).
+    ``expert_attention`` restricts the expert layers' SDPA to the named backends (``SDPA_BACKENDS``;
+    a constant of the layer functions, so each choice is its own compiled graph). ``predict`` takes host numpy
     images (H, W, 3) or (3, H, W) uint8, the raw state and the instruction, and returns host
     numpy actions (H, raw action dim); ``capture()`` records it as one CUDA graph.
     """
@@ -274,6 +296,7 @@ class SmolVLAEngine:
         compile_scope: str = "layer",
         compile_backend: str = "inductor",
         compile_mode: str | None = None,
+        expert_attention: Iterable[str] = (),
         text_len: int | None = None,
     ) -> None:
         from plug_vla.backbones.smolvlm import SmolVLMBackbone
@@ -320,6 +343,12 @@ class SmolVLAEngine:
         if compile_scope not in ("layer", "stage"):
             raise ValueError(f"compile_scope must be 'layer' or 'stage', got {compile_scope!r}")
         self.scope, self.backend, self.mode = compile_scope, compile_backend, compile_mode
+        self.expert_attention = tuple(expert_attention)
+        if set(self.expert_attention) - set(SDPA_BACKENDS):
+            raise ValueError(
+                f"expert_attention: unknown SDPA backends {sorted(set(self.expert_attention) - set(SDPA_BACKENDS))}; "
+                f"known: {', '.join(SDPA_BACKENDS)}"
+            )
         self._functions(compile)
         self._pack_cache: dict[tuple[Any, ...], tuple[Any, Tensor]] = {}
         self.refresh()
@@ -358,7 +387,7 @@ class SmolVLAEngine:
         stage = self.scope == "stage"
         stage_parts, parts = (parts, set()) if stage else (set(), parts)
         kw = {"heads": self.heads, "kvh": self.kvh, "hd": self.hd, "eps": self.eps}
-        ekw = {"heads": self.e_heads, "hd": self.e_hd, "eps": self.e_eps}
+        ekw = {"heads": self.e_heads, "hd": self.e_hd, "eps": self.e_eps, "attn": self.expert_attention}
         self.f_vis = bind("vision", vision_layer, heads=self.v_heads, eps=self.v_eps)
         self.f_llm = bind("llm", llm_layer, **kw)
         self.f_llm_kv = bind("llm", llm_kv, kvh=self.kvh, hd=self.hd, eps=self.eps)

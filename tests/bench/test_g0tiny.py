@@ -23,12 +23,14 @@ def run(script: str, tmp_path: Path, *args: str) -> dict:
 
 
 def test_infer_tiny(tmp_path: Path) -> None:
-    res = run("g0tiny_infer.py", tmp_path, "--warmup", "0", "--iters", "2", "--variants", "policy,eager,stage")
+    res = run("g0tiny_infer.py", tmp_path, "--warmup", "0", "--iters", "2", "--variants", "policy,eager,stage,stage_math")
     par = res["parity"]
     assert par["pass"]
     assert max(par["engine_fp32_vs_lerobot_fp32"] + par["policy_fp32_vs_lerobot_fp32"]) < 1e-5
     names = [r["name"] for r in res["runs"]]
-    assert names == ["lerobot_fp32", "ours_policy_modules_fp32", "ours_engine_eager", "ours_engine_stage"]
+    assert names == [
+        "lerobot_fp32", "ours_policy_modules_fp32", "ours_engine_eager", "ours_engine_stage", "ours_engine_stage_math",
+    ]  # fmt: skip
     for r in res["runs"]:
         assert r["host_ms"]["n"] == 2 and math.isfinite(r["host_ms"]["p50"])
     assert {"vision_ms", "prefix_ms", "step_ms"} <= set(res["runs"][0])

@@ -307,6 +307,28 @@ def test_engine_stage_scope_computes_the_same_chunk(imported: Path) -> None:
         SmolVLAEngine(ours, dtype=torch.float32, compile_scope="model")
 
 
+def test_engine_expert_attention_backend_is_a_compiled_constant(imported: Path) -> None:
+    """``expert_attention`` picks the SDPA backend of the expert layers (the denoising loop): the
+    same chunk through the math kernel, traced whole by dynamo with the choice inside the graph;
+    an unknown backend is refused by name."""
+    from plug_vla.accel.smolvla import SmolVLAEngine
+    from plug_vla.policy import VLAPolicy
+
+    ours = VLAPolicy.from_dir(imported)
+    s = sample(41)
+    cams = {c.name: s["images"][c.key][0].numpy() for c in SmolVLAEngine(ours, dtype=torch.float32).cams}
+    args = (cams, s["state"][0].numpy(), "pick up the red cube")
+    ref = SmolVLAEngine(ours, dtype=torch.float32).predict(*args, noise=s["noise"].clone())
+    math_ = SmolVLAEngine(ours, dtype=torch.float32, expert_attention=("math",))
+    np.testing.assert_allclose(math_.predict(*args, noise=s["noise"].clone()), ref, rtol=0, atol=TOL)
+    torch._dynamo.reset()
+    traced = SmolVLAEngine(ours, dtype=torch.float32, compile=("expert",), compile_backend="aot_eager",
+                           expert_attention=("math",))  # fmt: skip
+    np.testing.assert_allclose(traced.predict(*args, noise=s["noise"].clone()), ref, rtol=0, atol=TOL)
+    with pytest.raises(ValueError, match="'tensorrt'"):
+        SmolVLAEngine(ours, dtype=torch.float32, expert_attention=("tensorrt",))
+
+
 def test_engine_training_step_is_capturable_and_packs_frozen_weights_once(imported: Path) -> None:
     """What ``GraphedTrainStep`` captures on the GPU: the engine's loss (noise and time given),
     backward and the gradient clip create no tensor from Python data and read nothing back. With the
