@@ -201,7 +201,8 @@ class VLAPolicy(L.LightningModule):
     def predict_action(self, raw_obs: dict[str, Any], instruction: str, **sample_kwargs: Any) -> np.ndarray:
         """One raw observation (dataset keys, no batch dim) -> (H, raw_action_dim) actions."""
         was_training = self.training
-        self.eval()
+        if was_training:  # eval() walks every submodule: ~2 ms per call for an 8B policy
+            self.eval()
         obs = self.embodiment.encode_env(raw_obs, instruction)
         chunk = self.predict_chunk(obs, **sample_kwargs)
         state_raw = {k.key: np.asarray(raw_obs[k.key])[None] for k in self.embodiment.state_keys() if k.key in raw_obs}

@@ -73,3 +73,23 @@ def test_eval_refuses_other_embodiment_sim(tiny_policy_dir: Path) -> None:
     r = run_cli("eval", str(tiny_policy_dir), "sim=maniskill", "episodes=1")
     assert r.returncode == 2
     assert "trained for 'demo_arm'" in r.stderr or "unknown sim" in r.stderr
+
+
+def test_predict_action_predicts_in_eval_mode_and_leaves_the_mode_as_it_was(
+    tiny_policy_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A training-mode policy predicts as in eval mode and goes back to training; an eval-mode one is
+    not switched again (``eval()`` walks every submodule: ~2 ms per call at 8B, bench/NOTES.md)."""
+    p = VLAPolicy.from_dir(tiny_policy_dir)
+    env = MujocoPickEnv()
+    obs = env.reset(seed=6)
+    assert not p.training
+    ref = p.predict_action(obs, env.instruction)
+    p.train()
+    np.testing.assert_array_equal(p.predict_action(obs, env.instruction), ref)
+    assert p.training and p.head.training
+    p.eval()
+    switches: list[bool] = []
+    monkeypatch.setattr(p, "train", lambda mode=True: switches.append(mode))
+    np.testing.assert_array_equal(p.predict_action(obs, env.instruction), ref)
+    assert switches == []
