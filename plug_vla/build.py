@@ -109,7 +109,9 @@ def build_components(
     embodiment = emb_sel.cls(emb_sel.config, stats)
     schema = embodiment.schema
     backbone = bb_sel.cls(bb_sel.config, schema, assets=None if assets is None else assets / "backbone")
-    spec = head_spec(backbone, schema, num_embodiments=int(getattr(head_sel.config, "num_embodiments", 1) or 1))
+    spec = head_spec(
+        backbone, schema, num_embodiments=int(getattr(head_sel.config, "num_embodiments", 1) or 1)
+    )
     head = head_sel.cls(head_sel.config, spec, assets=None if assets is None else assets / "head")
     check_shapes(schema, backbone, head)
     for obj, sel in ((backbone, bb_sel), (head, head_sel), (embodiment, emb_sel)):
@@ -122,7 +124,9 @@ def build_policy(cfg: Mapping[str, Any], stats: Mapping[str, Any] | None = None)
     from plug_vla.policy import OptimConfig, PolicyMeta, VLAPolicy
 
     cfg = _plain(cfg)
-    backbone, head, embodiment = build_components(cfg["backbone"], cfg["head"], cfg["embodiment"], stats=stats)
+    backbone, head, embodiment = build_components(
+        cfg["backbone"], cfg["head"], cfg["embodiment"], stats=stats
+    )
     optim = bind(OptimConfig, cfg.get("optim") or {}, where="optim")
     meta = PolicyMeta(
         backbone=backbone.selected.as_dict(),
@@ -140,7 +144,9 @@ def validate_recipe(cfg: Mapping[str, Any]) -> list[str]:
     for kind, reg in (("embodiment", EMBODIMENTS), ("backbone", BACKBONES), ("head", HEADS)):
         sel = select(kind, reg, cfg.get(kind))
         entry = reg.entry(sel.name)
-        lines.append(f"{kind:<11} {sel.name:<18} {entry.dist} {entry.version}  {type(sel.config).__name__} ok")
+        lines.append(
+            f"{kind:<11} {sel.name:<18} {entry.dist} {entry.version}  {type(sel.config).__name__} ok"
+        )
     from plug_vla.policy import OptimConfig
     from plug_vla.strategies import make_strategy, strategy_kwargs
     from plug_vla.train import SECTIONS, missing_inputs
@@ -153,7 +159,9 @@ def validate_recipe(cfg: Mapping[str, Any]) -> list[str]:
     if isinstance(strategy, Mapping):
         name, kw = strategy_kwargs(strategy)
         built = make_strategy(strategy)  # the Lightning strategy object itself (no process group yet)
-        lines.append(f"strategy    {name:<18} {type(built).__name__} ({', '.join(sorted(kw)) or 'defaults'}) ok")
+        lines.append(
+            f"strategy    {name:<18} {type(built).__name__} ({', '.join(sorted(kw)) or 'defaults'}) ok"
+        )
     if cfg.get("sim"):
         from plug_vla.registry import SIMS
 

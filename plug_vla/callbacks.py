@@ -60,8 +60,9 @@ class SimEvalCallback(L.Callback):
         if step > 0 and step % self.every == 0 and step not in self.done_steps:
             self._evaluate(trainer, pl_module, step)
 
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
-                           batch_idx: int) -> None:
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
         if trainer.sanity_checking:
             return
         step = trainer.global_step
@@ -73,21 +74,37 @@ class SimEvalCallback(L.Callback):
             out = self.out_dir or Path(trainer.default_root_dir) / "eval"
             out.mkdir(parents=True, exist_ok=True)
             jobs = [
-                Job(seed=self.seed_offset + i, task=None, actor="policy",
-                    video=str(out / f"step{step:07d}.mp4") if (self.video and i == 0) else None)
+                Job(
+                    seed=self.seed_offset + i,
+                    task=None,
+                    actor="policy",
+                    video=str(out / f"step{step:07d}.mp4") if (self.video and i == 0) else None,
+                )
                 for i in range(self.episodes)
             ]
             was_training = pl_module.training
             pl_module.eval()
             try:
-                recs = run_jobs(jobs, self.sim, policy=pl_module, workers=0, replan_every=self.replan_every,
-                                desc=f"sim eval @ {step}", show_progress=False)
+                recs = run_jobs(
+                    jobs,
+                    self.sim,
+                    policy=pl_module,
+                    workers=0,
+                    replan_every=self.replan_every,
+                    desc=f"sim eval @ {step}",
+                    show_progress=False,
+                )
             finally:
                 pl_module.train(was_training)
             table = success_table(recs)["policy"]
             rate = float(table["success"])
-            row = {"step": step, "success_rate": rate, "episodes": len(recs),
-                   "mean_steps": float(np.mean([r.steps for r in recs])), "rank": trainer.global_rank}
+            row = {
+                "step": step,
+                "success_rate": rate,
+                "episodes": len(recs),
+                "mean_steps": float(np.mean([r.steps for r in recs])),
+                "rank": trainer.global_rank,
+            }
             self.history.append(row)
             (out / f"step{step:07d}.json").write_text(json.dumps({"row": row, "table": table}, indent=1))
             for logger in trainer.loggers:
@@ -101,7 +118,9 @@ class SimEvalCallback(L.Callback):
             if not trainer.is_global_zero:
                 waited = time.perf_counter() - t0
                 self.waits.append({"step": step, "rank": trainer.global_rank, "waited_s": round(waited, 3)})
-                log.info("rank %d waited %.1f s for the sim eval at step %d", trainer.global_rank, waited, step)
+                log.info(
+                    "rank %d waited %.1f s for the sim eval at step %d", trainer.global_rank, waited, step
+                )
 
     @staticmethod
     def _log_video(logger: Any, path: Path, step: int) -> None:
@@ -114,7 +133,9 @@ class SimEvalCallback(L.Callback):
         if isinstance(logger, WandbLogger):
             import wandb
 
-            logger.experiment.log({"eval/video": wandb.Video(str(path), format="mp4"), "trainer/global_step": step})
+            logger.experiment.log(
+                {"eval/video": wandb.Video(str(path), format="mp4"), "trainer/global_step": step}
+            )
 
 
 def _step_of(line: str) -> float:
@@ -145,29 +166,45 @@ class StepLog(L.Callback):
             lines = self.path.read_text().splitlines()
             kept = [ln for ln in lines if _step_of(ln) <= step]  # a line cut by a crash reads as step inf
             if len(kept) != len(lines):
-                log.info("step log: %d lines after step %d dropped (redone after resume)", len(lines) - len(kept), step)
+                log.info(
+                    "step log: %d lines after step %d dropped (redone after resume)",
+                    len(lines) - len(kept),
+                    step,
+                )
             from plug_vla.io import atomic_write_text
 
             atomic_write_text(self.path, "".join(ln + "\n" for ln in kept))
 
-    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int) -> None:
+    def on_train_batch_start(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int
+    ) -> None:
         from plug_vla.data.datamodule import split_cotrain_batch
 
         vla, _ = split_cotrain_batch(batch)
         rec: dict[str, Any] = {"lr": [float(g["lr"]) for g in trainer.optimizers[0].param_groups]}
         if self.batches:
-            for key, name in (("episode_index", "episodes"), ("frame_index", "frames"), ("dataset_index", "datasets")):
+            for key, name in (
+                ("episode_index", "episodes"),
+                ("frame_index", "frames"),
+                ("dataset_index", "datasets"),
+            ):
                 if key in vla:
                     rec[name] = [int(x) for x in vla[key].reshape(-1).tolist()]
         self._pending = rec
 
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
-                           batch_idx: int) -> None:
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
         if not trainer.is_global_zero:
             return
         loss = outputs.get("loss") if isinstance(outputs, dict) else outputs
-        rec = {"step": int(trainer.global_step), "epoch": int(trainer.current_epoch), "batch": int(batch_idx),
-               "loss": None if loss is None else float(loss.detach()), **self._pending}
+        rec = {
+            "step": int(trainer.global_step),
+            "epoch": int(trainer.current_epoch),
+            "batch": int(batch_idx),
+            "loss": None if loss is None else float(loss.detach()),
+            **self._pending,
+        }
         rec["skipped"] = loss is None  # a non-finite loss with optim.nonfinite=skip
         with open(self.path, "a") as f:
             f.write(json.dumps(rec) + "\n")

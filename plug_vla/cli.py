@@ -37,8 +37,15 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from plug_vla.io import IntegrityError
     from plug_vla.registry import RegistryError
 
-    errs: list[type[BaseException]] = [ConfigError, ContractError, RegistryError, StatsError, IntegrityError,
-                                       FileNotFoundError, FileExistsError]
+    errs: list[type[BaseException]] = [
+        ConfigError,
+        ContractError,
+        RegistryError,
+        StatsError,
+        IntegrityError,
+        FileNotFoundError,
+        FileExistsError,
+    ]
     try:
         from plug_vla.data.validate import DatasetError  # type: ignore[attr-defined]
 
@@ -94,7 +101,9 @@ def cmd_list(args: argparse.Namespace) -> int:
 
         if strict_mode():
             k, e = broken[0]
-            print(f"error: strict plugin mode: {k} {e.name!r} from {e.dist} failed: {e.error}", file=sys.stderr)
+            print(
+                f"error: strict plugin mode: {k} {e.name!r} from {e.dist} failed: {e.error}", file=sys.stderr
+            )
             return 2
     return 0
 
@@ -121,8 +130,11 @@ def cmd_show(args: argparse.Namespace) -> int:
     if cfg is not None and dataclasses.is_dataclass(cfg):
         print(f"config {cfg.__name__}:")
         for f in dataclasses.fields(cfg):
-            default = f.default if f.default is not dataclasses.MISSING else (
-                f.default_factory() if f.default_factory is not dataclasses.MISSING else "<required>")  # type: ignore[misc]
+            default = (
+                f.default
+                if f.default is not dataclasses.MISSING
+                else (f.default_factory() if f.default_factory is not dataclasses.MISSING else "<required>")
+            )  # type: ignore[misc]
             print(f"  {f.name:<24} = {default!r}")
     module = sys.modules[cls.__module__]
     presets = getattr(module, "PRESETS", None)
@@ -251,7 +263,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     replan = int(replan) if replan else None
     if policy is not None:
         k = replan or policy.head.horizon
-        src = "replan_every=" if "replan_every" in opts else "the recipe's eval.replan_every" if replan else "the chunk"
+        src = (
+            "replan_every="
+            if "replan_every" in opts
+            else "the recipe's eval.replan_every"
+            if replan
+            else "the chunk"
+        )
         print(f"replanning every {k} of the {policy.head.horizon} actions of a chunk ({src})")
     if args.server:
         if policy is None:
@@ -262,8 +280,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         recs = run_jobs(jobs, sim_node, policy=remote, workers=0, replan_every=replan)
     else:
         workers = int(opts.get("workers", 0))
-        recs = run_jobs(jobs, sim_node, policy=policy, policy_dir=policy_dir, workers=workers,
-                        replan_every=replan)
+        recs = run_jobs(
+            jobs, sim_node, policy=policy, policy_dir=policy_dir, workers=workers, replan_every=replan
+        )
     save_records(recs, out)
     if any(r.suite for r in recs):
         print(format_suite_table(suite_table(recs)))
@@ -276,8 +295,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from plug_vla.demo import DemoConfig, run_demo
 
-    cfg = DemoConfig(out=args.out, episodes=args.episodes, eval_episodes=args.eval_episodes,
-                     workers=args.workers, overrides=args.overrides, reuse_dataset=not args.fresh)
+    cfg = DemoConfig(
+        out=args.out,
+        episodes=args.episodes,
+        eval_episodes=args.eval_episodes,
+        workers=args.workers,
+        overrides=args.overrides,
+        reuse_dataset=not args.fresh,
+    )
     summary = run_demo(cfg)
     return 0 if summary["policy_dir"] else 1
 
@@ -318,28 +343,46 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("dest")
     s.set_defaults(fn=cmd_cp)
 
-    s = sub.add_parser("train", help="train a recipe with Lightning (run dir: logs, checkpoints, config, policy)")
+    s = sub.add_parser(
+        "train", help="train a recipe with Lightning (run dir: logs, checkpoints, config, policy)"
+    )
     s.add_argument("recipe", help="recipe name (plug-vla recipes) or path to a recipe .yaml")
-    s.add_argument("overrides", nargs="*", help="backbone=<name> head=<name> embodiment=<name> key.sub=value ...")
+    s.add_argument(
+        "overrides", nargs="*", help="backbone=<name> head=<name> embodiment=<name> key.sub=value ..."
+    )
     s.set_defaults(fn=cmd_train)
 
     s = sub.add_parser("eval", help="closed-loop evaluation of a policy directory in a simulator")
     s.add_argument("policy_dir", nargs="?", help="a policy directory (leave out with --no-policy)")
-    s.add_argument("overrides", nargs="*",
-                   help="sim=<name> episodes=N workers=N seed=N out=DIR actors=policy,expert,zero task=I video=N; "
-                        "other key=value pairs configure the sim (e.g. suite=libero_goal task_ids=[1,8]). "
-                        "Sims with official episodes (LIBERO) run N episodes of every task.")
-    s.add_argument("--no-policy", action="store_true",
-                   help="evaluate only the scripted expert and the zero-action baseline (actors=expert,zero)")
-    s.add_argument("--server", default=None, help="ws://host:port of a running `plug-vla serve` (policy out of process)")
+    s.add_argument(
+        "overrides",
+        nargs="*",
+        help="sim=<name> episodes=N workers=N seed=N out=DIR actors=policy,expert,zero task=I video=N; "
+        "other key=value pairs configure the sim (e.g. suite=libero_goal task_ids=[1,8]). "
+        "Sims with official episodes (LIBERO) run N episodes of every task.",
+    )
+    s.add_argument(
+        "--no-policy",
+        action="store_true",
+        help="evaluate only the scripted expert and the zero-action baseline (actors=expert,zero)",
+    )
+    s.add_argument(
+        "--server", default=None, help="ws://host:port of a running `plug-vla serve` (policy out of process)"
+    )
     s.set_defaults(fn=cmd_eval)
 
     from plug_vla.demo import DemoConfig  # light: the heavy imports live inside run_demo
 
-    s = sub.add_parser("demo", help="README's main job: record expert data in MuJoCo, train, evaluate, report")
+    s = sub.add_parser(
+        "demo", help="README's main job: record expert data in MuJoCo, train, evaluate, report"
+    )
     s.add_argument("--out", default="outputs/demo")
-    s.add_argument("--episodes", type=int, default=DemoConfig.episodes,
-                   help="expert episodes to record, each scene once per instruction (default %(default)s)")
+    s.add_argument(
+        "--episodes",
+        type=int,
+        default=DemoConfig.episodes,
+        help="expert episodes to record, each scene once per instruction (default %(default)s)",
+    )
     s.add_argument("--eval-episodes", type=int, default=50, help="held-out evaluation episodes per actor")
     s.add_argument("--workers", type=int, default=2)
     s.add_argument("--fresh", action="store_true", help="re-record the dataset even if one exists")
@@ -354,9 +397,13 @@ def build_parser() -> argparse.ArgumentParser:
 def _extra_commands() -> list[Any]:
     """Subcommands living beside their feature (data tools, tokenizer, server, importers)."""
     out = []
-    for mod, attr in (("plug_vla.data.cli", "add_parser"), ("plug_vla.heads.cli", "add_parser"),
-                      ("plug_vla.serve.cli", "add_parser"), ("plug_vla.importers.cli", "add_parser"),
-                      ("plug_vla.predict", "add_parser")):
+    for mod, attr in (
+        ("plug_vla.data.cli", "add_parser"),
+        ("plug_vla.heads.cli", "add_parser"),
+        ("plug_vla.serve.cli", "add_parser"),
+        ("plug_vla.importers.cli", "add_parser"),
+        ("plug_vla.predict", "add_parser"),
+    ):
         try:
             m = __import__(mod, fromlist=[attr])
         except ImportError:
@@ -370,7 +417,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.strict_plugins:
         os.environ["PLUG_VLA_STRICT_PLUGINS"] = "1"
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     if not getattr(args, "fn", None):
         parser.print_help()
         return 0

@@ -6,11 +6,9 @@ import dataclasses
 import types
 import typing
 from collections.abc import Mapping
-from typing import Any, TypeVar
+from typing import Any
 
 from plug_vla.registry import did_you_mean
-
-C = TypeVar("C")
 
 
 class ConfigError(ValueError):
@@ -88,7 +86,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     return value
 
 
-def bind(cls: type[C], values: Mapping[str, Any] | None, where: str = "") -> C:
+def bind[C](cls: type[C], values: Mapping[str, Any] | None, where: str = "") -> C:
     """Build ``cls`` (a dataclass) from ``values``; unknown keys and bad types name the key."""
     values = dict(_to_plain(values) or {})
     prefix = f"{where}." if where else ""

@@ -280,8 +280,13 @@ def _raw_action_dim(env: SimEnv) -> int:
     return int(env.lerobot_features()["action"]["shape"][0])
 
 
-def _run_jobs(policy: Any, sim_node: dict[str, Any], jobs: list[Job], replan_every: int | None,
-              progress: Callable[[EpisodeRecord], None] | None = None) -> list[EpisodeRecord]:
+def _run_jobs(
+    policy: Any,
+    sim_node: dict[str, Any],
+    jobs: list[Job],
+    replan_every: int | None,
+    progress: Callable[[EpisodeRecord], None] | None = None,
+) -> list[EpisodeRecord]:
     env = make_sim(sim_node)
     out = []
     try:
@@ -341,7 +346,11 @@ def run_jobs(
         manager = ctx.Manager()
         queue = manager.Queue()
         shards = [jobs[i::workers] for i in range(workers)]
-        args = [(None if policy_dir is None else str(policy_dir), sim_node, s, replan_every, queue) for s in shards if s]
+        args = [
+            (None if policy_dir is None else str(policy_dir), sim_node, s, replan_every, queue)
+            for s in shards
+            if s
+        ]
         with ctx.Pool(len(args)) as pool:
             res = pool.map_async(_worker, args)
             done = 0

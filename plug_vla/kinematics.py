@@ -59,8 +59,13 @@ class Kinematics:
     model in pinocchio's order). Joints not listed stay at ``rest`` (default: the model's neutral).
     """
 
-    def __init__(self, urdf: str | Path, ee_frame: str, joints: Sequence[str] | None = None,
-                 rest: Sequence[float] | None = None) -> None:
+    def __init__(
+        self,
+        urdf: str | Path,
+        ee_frame: str,
+        joints: Sequence[str] | None = None,
+        rest: Sequence[float] | None = None,
+    ) -> None:
         self.urdf = Path(urdf)
         self.model = pin.buildModelFromUrdf(str(self.urdf))
         self.data = self.model.createData()

@@ -96,8 +96,12 @@ class VLAPolicy(L.LightningModule):
         self.skipped_steps: list[dict[str, Any]] = []
         self._last_episodes: list[int] = []
         # plain data only: checkpoints must load with torch.load(weights_only=True)
-        self.save_hyperparameters({"optim": dataclasses.asdict(self.optim),
-                                   "meta": dataclasses.asdict(meta) if meta is not None else None})
+        self.save_hyperparameters(
+            {
+                "optim": dataclasses.asdict(self.optim),
+                "meta": dataclasses.asdict(meta) if meta is not None else None,
+            }
+        )
 
     # -- core ------------------------------------------------------------------------------------
     def encode(self, batch: dict[str, Any]) -> tuple[Observation, ActionTarget]:
@@ -119,16 +123,22 @@ class VLAPolicy(L.LightningModule):
         self._last_episodes = [] if obs.episode_index is None else sorted(set(obs.episode_index.tolist()))
         loss, metrics = self.compute_loss(obs, target)
         if vlm_batch is not None:  # VLM co-training: loss = action loss + loss_scale * VLM loss (StarVLA)
-            vlm_loss = self.backbone.vlm_loss(vlm_batch["image"], list(vlm_batch["prompt"]), list(vlm_batch["answer"]))
+            vlm_loss = self.backbone.vlm_loss(
+                vlm_batch["image"], list(vlm_batch["prompt"]), list(vlm_batch["answer"])
+            )
             metrics = {**metrics, "vla_loss": loss.detach(), "vlm_loss": vlm_loss.detach()}
             loss = loss + float(vlm_batch["loss_scale"]) * vlm_loss
         if not torch.isfinite(loss):
             eps = self._last_episodes
             rec = {"step": int(self.global_step) + 1, "loss": float(loss.detach()), "episodes": eps}
-            log.warning("non-finite loss at step %d (episodes %s): %s", rec["step"], eps, self.optim.nonfinite)
+            log.warning(
+                "non-finite loss at step %d (episodes %s): %s", rec["step"], eps, self.optim.nonfinite
+            )
             self.skipped_steps.append(rec)
             if self.optim.nonfinite == "stop":
-                raise NonFiniteLossError(f"non-finite loss {rec['loss']} at step {rec['step']}, episodes {eps}")
+                raise NonFiniteLossError(
+                    f"non-finite loss {rec['loss']} at step {rec['step']}, episodes {eps}"
+                )
             return None  # Lightning skips the optimizer step
         bs = obs.batch_size
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
@@ -143,11 +153,18 @@ class VLAPolicy(L.LightningModule):
         return loss
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
-        bad = [n for n, p in self.named_parameters() if p.grad is not None and not torch.isfinite(p.grad).all()]
+        bad = [
+            n for n, p in self.named_parameters() if p.grad is not None and not torch.isfinite(p.grad).all()
+        ]
         if bad:
             step, eps = int(self.global_step) + 1, self._last_episodes
-            log.warning("non-finite gradient at step %d (episodes %s) in %s: %s", step, eps, bad[:3],
-                        self.optim.nonfinite)
+            log.warning(
+                "non-finite gradient at step %d (episodes %s) in %s: %s",
+                step,
+                eps,
+                bad[:3],
+                self.optim.nonfinite,
+            )
             self.skipped_steps.append({"step": step, "grad": bad[:3], "episodes": eps})
             if self.optim.nonfinite == "stop":
                 raise NonFiniteLossError(f"non-finite gradients at step {step}, episodes {eps}: {bad[:3]}")
@@ -205,7 +222,9 @@ class VLAPolicy(L.LightningModule):
             self.eval()
         obs = self.embodiment.encode_env(raw_obs, instruction)
         chunk = self.predict_chunk(obs, **sample_kwargs)
-        state_raw = {k.key: np.asarray(raw_obs[k.key])[None] for k in self.embodiment.state_keys() if k.key in raw_obs}
+        state_raw = {
+            k.key: np.asarray(raw_obs[k.key])[None] for k in self.embodiment.state_keys() if k.key in raw_obs
+        }
         out = self.embodiment.decode(chunk, state_raw)[0]
         if was_training:
             self.train()
@@ -272,6 +291,8 @@ class VLAPolicy(L.LightningModule):
         state = load_file(str(path / WEIGHTS), device=map_location)
         missing, unexpected = policy.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise IntegrityError(f"{path}: weights do not match the model: missing {missing[:5]}, unexpected {unexpected[:5]}")
+            raise IntegrityError(
+                f"{path}: weights do not match the model: missing {missing[:5]}, unexpected {unexpected[:5]}"
+            )
         policy.eval()
         return policy

@@ -147,7 +147,9 @@ def compose_recipe(name: str, overrides: list[str] | None = None) -> DictConfig:
             cfg[kind] = node
         for ov in late:
             key, _, val = ov.partition("=")
-            OmegaConf.update(cfg, key.lstrip("+"), OmegaConf.create({"v": _yaml_value(val)}).v, force_add=True)
+            OmegaConf.update(
+                cfg, key.lstrip("+"), OmegaConf.create({"v": _yaml_value(val)}).v, force_add=True
+            )
         cfg["recipe_name"] = info.name
     return cfg
 

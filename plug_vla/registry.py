@@ -13,9 +13,7 @@ import traceback
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from importlib import metadata
-from typing import Any, Generic, TypeVar
-
-T = TypeVar("T")
+from typing import Any
 
 STRICT_ENV = "PLUG_VLA_STRICT_PLUGINS"
 
@@ -71,7 +69,7 @@ class BrokenPlugin:
     error: str
 
 
-class Registry(Generic[T]):
+class Registry[T]:
     """Name -> component for one kind (``backbones``, ``heads``, ...).
 
     ``get`` loads only the entry asked for. Two distributions registering one name is an error

@@ -88,8 +88,12 @@ class SafetyFilter:
     ``plug_vla.kinematics.Kinematics.panda().fk``.
     """
 
-    def __init__(self, config: SafetyConfig, fk: Callable[[np.ndarray], tuple[np.ndarray, Any]] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        config: SafetyConfig,
+        fk: Callable[[np.ndarray], tuple[np.ndarray, Any]] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         c = config
         self.config, self.fk, self.clock = c, fk, clock
         self.lower = self._vec(c.lower, -np.inf, "lower")
@@ -119,8 +123,11 @@ class SafetyFilter:
     def _vec(self, v: Sequence[float] | float | None, default: float, name: str) -> np.ndarray:
         if v is None:
             return np.full(self.config.dim, default)
-        a = np.broadcast_to(np.asarray(v, dtype=np.float64), (self.config.dim,)).copy() if np.ndim(v) == 0 \
+        a = (
+            np.broadcast_to(np.asarray(v, dtype=np.float64), (self.config.dim,)).copy()
+            if np.ndim(v) == 0
             else np.asarray(v, dtype=np.float64)
+        )
         if a.shape != (self.config.dim,):
             raise ValueError(f"safety: {name} needs {self.config.dim} values, got {a.shape}")
         return a
@@ -149,8 +156,9 @@ class SafetyFilter:
         return SafetyResult(self.last.copy(), False, notes)
 
     # -- filtering ---------------------------------------------------------------------------------
-    def filter(self, action: np.ndarray, now: float | None = None,
-               stamp: float | None = None) -> SafetyResult:
+    def filter(
+        self, action: np.ndarray, now: float | None = None, stamp: float | None = None
+    ) -> SafetyResult:
         """One command -> what to send. ``stamp``: when the observation behind it was taken."""
         c = self.config
         now = self.clock() if now is None else now
@@ -178,8 +186,10 @@ class SafetyFilter:
             if ratio.max() > 1.0:
                 over = vd[ratio > 1.0]
                 out[vd] = self.last[vd] + delta / ratio.max()
-                msg = (f"step {delta[ratio > 1.0].tolist()} exceeds {self.step[over].tolist()}; "
-                       f"scaled by {1 / ratio.max():.3f}")
+                msg = (
+                    f"step {delta[ratio > 1.0].tolist()} exceeds {self.step[over].tolist()}; "
+                    f"scaled by {1 / ratio.max():.3f}"
+                )
                 self._note("velocity", now, over, msg, notes)
         if self.box is not None:
             lo, hi = self.box
@@ -195,8 +205,10 @@ class SafetyFilter:
                 q = out if jd is None else out[np.asarray(jd)]
                 pos = np.asarray(self.fk(q)[0], dtype=np.float64).reshape(3)
                 if ((pos < lo) | (pos > hi)).any():
-                    msg = (f"joint command puts the eef at {pos.round(4).tolist()}, outside "
-                           f"[{lo.tolist()}, {hi.tolist()}]: rejected")
+                    msg = (
+                        f"joint command puts the eef at {pos.round(4).tolist()}, outside "
+                        f"[{lo.tolist()}, {hi.tolist()}]: rejected"
+                    )
                     self._note("workspace", now, (), msg, notes)
                     return self._hold(now, notes)
         if c.gripper_dims:
@@ -209,8 +221,9 @@ class SafetyFilter:
         self.last, self.last_time, self._stale_noted = out.copy(), now, False
         return SafetyResult(out, True, notes)
 
-    def filter_chunk(self, chunk: np.ndarray, now: float | None = None,
-                     stamp: float | None = None) -> list[SafetyResult]:
+    def filter_chunk(
+        self, chunk: np.ndarray, now: float | None = None, stamp: float | None = None
+    ) -> list[SafetyResult]:
         """(H, dim) actions, each limited relative to the previous one, as they will be executed."""
         now = self.clock() if now is None else now
         steps = np.asarray(chunk)
@@ -224,8 +237,13 @@ class SafetyFilter:
             return None
         notes: list[Intervention] = []
         if not self._stale_noted:
-            self._note("watchdog", now, (), f"no valid command for {now - self.last_time:.3f} s "
-                       f"(> {c.watchdog_s} s): {c.on_stale}", notes)
+            self._note(
+                "watchdog",
+                now,
+                (),
+                f"no valid command for {now - self.last_time:.3f} s (> {c.watchdog_s} s): {c.on_stale}",
+                notes,
+            )
             self._stale_noted = True
         return self._hold(now, notes, stop=c.on_stale == "stop")
 

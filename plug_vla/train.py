@@ -90,7 +90,12 @@ class Prepared:
     strategy: Any = "auto"
 
 
-SECTIONS: dict[str, type] = {"data": DataConfig, "trainer": TrainerConfig, "eval": EvalConfig, "run": RunConfig}
+SECTIONS: dict[str, type] = {
+    "data": DataConfig,
+    "trainer": TrainerConfig,
+    "eval": EvalConfig,
+    "run": RunConfig,
+}
 WEIGHT_KEYS = ("pretrained", "tokenizer")  # component keys that name a local model folder
 
 
@@ -109,20 +114,32 @@ def missing_inputs(cfg: dict[str, Any], data: DataConfig) -> list[str]:
                 continue
             path = Path(str(node[key]))
             if not (path / "config.json").is_file() and not (key == "tokenizer" and path.is_dir()):
-                hint = _fetch_hint(node.get("fetch") if key == "pretrained" else None, path,
-                                   f"download the model into that folder, or point {kind}.{key} at a local copy")
-                out.append(f"{kind}.{key}: no Hugging Face model folder at {path} (config.json missing). {hint}")
+                hint = _fetch_hint(
+                    node.get("fetch") if key == "pretrained" else None,
+                    path,
+                    f"download the model into that folder, or point {kind}.{key} at a local copy",
+                )
+                out.append(
+                    f"{kind}.{key}: no Hugging Face model folder at {path} (config.json missing). {hint}"
+                )
     for i, spec in enumerate(data.datasets):
         root = Path(spec.root)
         if not (root / "meta" / "info.json").exists():
-            hint = _fetch_hint(spec.fetch, root, "Record one with `plug-vla demo` / plug_vla.data.record, "
-                               "or convert/download it there.")
-            out.append(f"data.datasets[{i}] ({spec.repo_id}): no LeRobot dataset at {root} (meta/info.json "
-                       f"missing). {hint}")
+            hint = _fetch_hint(
+                spec.fetch,
+                root,
+                "Record one with `plug-vla demo` / plug_vla.data.record, or convert/download it there.",
+            )
+            out.append(
+                f"data.datasets[{i}] ({spec.repo_id}): no LeRobot dataset at {root} (meta/info.json "
+                f"missing). {hint}"
+            )
     if data.vlm is not None and data.vlm.path is not None and not Path(data.vlm.path).is_file():
         path = Path(data.vlm.path)
-        out.append(f"data.vlm.path: no VLM co-training file at {path}. "
-                   + _fetch_hint(data.vlm.fetch, path, "Write one (JSONL or LLaVA JSON, see VLMCotrainConfig)."))
+        out.append(
+            f"data.vlm.path: no VLM co-training file at {path}. "
+            + _fetch_hint(data.vlm.fetch, path, "Write one (JSONL or LLaVA JSON, see VLMCotrainConfig).")
+        )
     return out
 
 
@@ -131,7 +148,9 @@ def check_inputs(cfg: dict[str, Any], data: DataConfig) -> None:
     if len(missing) == 1:
         raise FileNotFoundError(missing[0])
     if missing:
-        raise FileNotFoundError(f"{len(missing)} inputs of the recipe are missing:\n  " + "\n  ".join(missing))
+        raise FileNotFoundError(
+            f"{len(missing)} inputs of the recipe are missing:\n  " + "\n  ".join(missing)
+        )
 
 
 def preflight(data: DataConfig, embodiment: Any) -> None:
@@ -174,8 +193,22 @@ def preflight(data: DataConfig, embodiment: Any) -> None:
                 )
 
 
-KNOWN_KEYS = ("backbone", "head", "embodiment", "optim", "data", "trainer", "eval", "run", "sim", "horizon",
-              "recipe_name", "notes", "source", "tokenizer")
+KNOWN_KEYS = (
+    "backbone",
+    "head",
+    "embodiment",
+    "optim",
+    "data",
+    "trainer",
+    "eval",
+    "run",
+    "sim",
+    "horizon",
+    "recipe_name",
+    "notes",
+    "source",
+    "tokenizer",
+)
 
 
 def prepare(cfg: dict[str, Any]) -> Prepared:
@@ -198,15 +231,22 @@ def prepare(cfg: dict[str, Any]) -> Prepared:
     if not data.datasets:
         raise ConfigError("data.datasets: no dataset given (data.datasets=[{root: ..., repo_id: ...}])")
     # components first: unknown names and keys fail before any dataset is opened
-    sel = {kind: select(kind, REGISTRIES[kind + "s"], cfg.get(kind)) for kind in ("embodiment", "backbone", "head")}
+    sel = {
+        kind: select(kind, REGISTRIES[kind + "s"], cfg.get(kind))
+        for kind in ("embodiment", "backbone", "head")
+    }
     strategy = make_strategy(trainer.strategy)
     kind = trainer.strategy.get("name") if isinstance(trainer.strategy, dict) else str(trainer.strategy)
     if trainer.accelerator == "cpu" and str(kind).startswith(("fsdp", "deepspeed")):
-        raise ConfigError(f"trainer.strategy: Lightning runs {kind} on GPUs only (trainer.accelerator is cpu); "
-                          "use trainer=cpu_ddp for several CPU processes")
+        raise ConfigError(
+            f"trainer.strategy: Lightning runs {kind} on GPUs only (trainer.accelerator is cpu); "
+            "use trainer=cpu_ddp for several CPU processes"
+        )
     if data.vlm is not None and data.vlm.path is not None and not sel["backbone"].cls.has_language_model:
-        raise ConfigError(f"data.vlm: backbone {sel['backbone'].name!r} has no language model to co-train "
-                          "on image+text data")
+        raise ConfigError(
+            f"data.vlm: backbone {sel['backbone'].name!r} has no language model to co-train "
+            "on image+text data"
+        )
     check_inputs(cfg, data)  # every missing dataset / weights folder at once, with what to fetch
     embodiment = sel["embodiment"].cls(sel["embodiment"].config)
     horizon = int(getattr(sel["head"].config, "horizon", cfg.get("horizon", 1)))
@@ -238,7 +278,9 @@ def normalized_action_chunks(embodiment: Any, dm: Any, max_chunks: int = 50_000)
     for src in dm.train_sources:
         cols = vector_columns(src.ds, keys)
         for _, sl in episodes_of(cols):
-            acts = {k.key: torch.as_tensor(_chunks(cols[k.key][sl], horizon)[0]) for k in embodiment.action_keys()}
+            acts = {
+                k.key: torch.as_tensor(_chunks(cols[k.key][sl], horizon)[0]) for k in embodiment.action_keys()
+            }
             state = {k.key: torch.as_tensor(cols[k.key][sl]) for k in embodiment.state_keys()}
             out.append(embodiment.normalize_actions(acts, state))
     chunks = torch.cat(out).float()
@@ -254,7 +296,9 @@ RUN_DIR_ENV = "PLUG_VLA_RUN_DIR"  # set by rank 0 for the processes Lightning la
 def not_rank_zero() -> bool:
     """Whether this process is a rank > 0 of a distributed run, from the launchers' environment
     (Lightning's own launcher sets LOCAL_RANK / NODE_RANK for the processes it starts; torchrun RANK)."""
-    return any(int(os.environ.get(k, "0") or 0) > 0 for k in ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK"))
+    return any(
+        int(os.environ.get(k, "0") or 0) > 0 for k in ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK")
+    )
 
 
 def make_run_dir(cfg: dict[str, Any], run: RunConfig, child: bool = False) -> Path:
@@ -263,8 +307,10 @@ def make_run_dir(cfg: dict[str, Any], run: RunConfig, child: bool = False) -> Pa
     if child and os.environ.get(RUN_DIR_ENV):
         return Path(os.environ[RUN_DIR_ENV])
     if child or int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        raise ConfigError("run.dir: processes started by an external launcher (torchrun, SLURM) must share one "
-                          "run directory; set run.dir")
+        raise ConfigError(
+            "run.dir: processes started by an external launcher (torchrun, SLURM) must share one "
+            "run directory; set run.dir"
+        )
     name = str(cfg.get("recipe_name", "recipe")).replace("/", "-")
     return Path(run.root) / name / time.strftime("%Y%m%d-%H%M%S")
 
@@ -280,8 +326,9 @@ def full_state_for_policy(trainer: Any) -> dict[str, Any] | None:
     from torch.distributed.fsdp import FullyShardedDataParallel as FSDP
 
     model = trainer.strategy.model
-    with FSDP.state_dict_type(model, StateDictType.FULL_STATE_DICT, FullStateDictConfig(offload_to_cpu=True,
-                                                                                        rank0_only=True)):
+    with FSDP.state_dict_type(
+        model, StateDictType.FULL_STATE_DICT, FullStateDictConfig(offload_to_cpu=True, rank0_only=True)
+    ):
         state = model.state_dict()
     return state if trainer.is_global_zero else None
 
@@ -339,7 +386,9 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
             from lightning.pytorch.loggers import WandbLogger
 
             os.environ.setdefault("WANDB_MODE", t.wandb_mode)
-            loggers.append(WandbLogger(project=t.wandb_project, save_dir=str(run_dir), offline=t.wandb_mode == "offline"))
+            loggers.append(
+                WandbLogger(project=t.wandb_project, save_dir=str(run_dir), offline=t.wandb_mode == "offline")
+            )
         ckpt_dir = run_dir / "checkpoints"
         callbacks: list[Any] = [
             AtomicCheckpoint(ckpt_dir, every_n_steps=t.checkpoint_every_n_steps, keep=t.keep_checkpoints),
@@ -357,9 +406,15 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
         if p.eval.every_n_steps > 0:
             if not cfg.get("sim"):
                 raise ConfigError("eval.every_n_steps > 0 needs a sim: node (sim=<name>)")
-            sim_eval = SimEvalCallback(p.eval.every_n_steps, p.eval.episodes, cfg["sim"],
-                                       seed_offset=p.eval.seed_offset, out_dir=run_dir / "eval",
-                                       replan_every=p.eval.replan_every, video=p.eval.video)
+            sim_eval = SimEvalCallback(
+                p.eval.every_n_steps,
+                p.eval.episodes,
+                cfg["sim"],
+                seed_offset=p.eval.seed_offset,
+                out_dir=run_dir / "eval",
+                replan_every=p.eval.replan_every,
+                video=p.eval.video,
+            )
             callbacks.append(sim_eval)
         trainer = L.Trainer(
             default_root_dir=str(run_dir),
@@ -372,7 +427,9 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
             precision=t.precision,
             accumulate_grad_batches=t.accumulate_grad_batches,
             gradient_clip_val=t.gradient_clip_val,
-            log_every_n_steps=max(1, min(t.log_every_n_steps, t.max_steps)) if t.max_steps > 0 else t.log_every_n_steps,
+            log_every_n_steps=max(1, min(t.log_every_n_steps, t.max_steps))
+            if t.max_steps > 0
+            else t.log_every_n_steps,
             val_check_interval=t.val_check_interval,
             check_val_every_n_epoch=t.check_val_every_n_epoch,
             limit_val_batches=None if p.data.val_fraction > 0 else 0,
@@ -398,8 +455,14 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
             policy_dir = p.policy.save_policy_dir(run_dir / "policy", state=full)
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if hasattr(v, "item")}
         rank = trainer.global_rank
-        result = {"run_dir": str(run_dir), "policy_dir": str(policy_dir) if policy_dir else None,
-                  "metrics": metrics, "steps": trainer.global_step, "rank": rank, "world_size": trainer.world_size}
+        result = {
+            "run_dir": str(run_dir),
+            "policy_dir": str(policy_dir) if policy_dir else None,
+            "metrics": metrics,
+            "steps": trainer.global_step,
+            "rank": rank,
+            "world_size": trainer.world_size,
+        }
         if sim_eval is not None:  # rank 0 evaluates; the others record their waits at the barrier
             result["sim_eval"] = {"rows": sim_eval.history, "waits": sim_eval.waits}
         name = "result.json" if rank == 0 else f"result.rank{rank}.json"

@@ -22,8 +22,19 @@ def pip_install_target(target: Path, *projects: Path) -> Path:
     """Really install distributions (with their entry points) into ``target`` with pip."""
     target.mkdir(parents=True, exist_ok=True)
     subprocess.run(
-        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index",
-         "--target", str(target), *map(str, projects)],
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "--target",
+            str(target),
+            *map(str, projects),
+        ],
         check=True,
         capture_output=True,
     )
@@ -39,30 +50,45 @@ def site_example(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def site_broken(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return pip_install_target(
-        tmp_path_factory.mktemp("site_broken"), PLUGINS / "plug_vla_example", DISTS / "broken_plugin",
+        tmp_path_factory.mktemp("site_broken"),
+        PLUGINS / "plug_vla_example",
+        DISTS / "broken_plugin",
         DISTS / "good_extra",
     )
 
 
 @pytest.fixture(scope="session")
 def site_dup(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return pip_install_target(tmp_path_factory.mktemp("site_dup"), PLUGINS / "plug_vla_example", DISTS / "dup_oft")
+    return pip_install_target(
+        tmp_path_factory.mktemp("site_dup"), PLUGINS / "plug_vla_example", DISTS / "dup_oft"
+    )
 
 
-def run_cli(*args: str, site: Path | None = None, env: dict[str, str] | None = None, cwd: Path | None = None,
-            timeout: float = 900) -> subprocess.CompletedProcess[str]:
+def run_cli(
+    *args: str,
+    site: Path | None = None,
+    env: dict[str, str] | None = None,
+    cwd: Path | None = None,
+    timeout: float = 900,
+) -> subprocess.CompletedProcess[str]:
     """Run ``plug-vla`` as a user would (a fresh process, optional extra site folder)."""
     e = dict(os.environ)
     if site is not None:
         e["PYTHONPATH"] = os.pathsep.join([str(site), e.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     e.update(env or {})
     return subprocess.run(
-        [sys.executable, "-m", "plug_vla.cli", *args], capture_output=True, text=True, env=e,
-        cwd=str(cwd or REPO), timeout=timeout,
+        [sys.executable, "-m", "plug_vla.cli", *args],
+        capture_output=True,
+        text=True,
+        env=e,
+        cwd=str(cwd or REPO),
+        timeout=timeout,
     )
 
 
-def run_py(code: str, site: Path | None = None, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+def run_py(
+    code: str, site: Path | None = None, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess[str]:
     e = dict(os.environ)
     if site is not None:
         e["PYTHONPATH"] = os.pathsep.join([str(site), e.get("PYTHONPATH", "")]).rstrip(os.pathsep)
@@ -101,8 +127,16 @@ def _record(root: Path, episodes: int, seed0: int = 0, paired: bool = False) -> 
         tasks = None
         if paired:
             seeds, tasks = [s for s in seeds for _ in range(2)], [0, 1]
-        record_dataset(MujocoPickEnv, root=root, repo_id="local/demo_pick", episodes=episodes,
-                       seeds=seeds, tasks=tasks, progress=False, overwrite=True)
+        record_dataset(
+            MujocoPickEnv,
+            root=root,
+            repo_id="local/demo_pick",
+            episodes=episodes,
+            seeds=seeds,
+            tasks=tasks,
+            progress=False,
+            overwrite=True,
+        )
     return root
 
 
@@ -123,9 +157,15 @@ def demo_policy_dir(tmp_path_factory: pytest.TempPathFactory, demo_dataset: Path
     run = _cache_dir(tmp_path_factory, "demo_run")
     policy = run / "policy"
     if not (policy / "manifest.json").exists():
-        r = run_cli("train", "demo/pick", f"++data.datasets=[{{root: '{demo_dataset}', repo_id: local/demo_pick}}]",
-                    f"++run.dir='{run}'", f"trainer.max_steps={DEMO_TEST_STEPS}", "trainer.enable_progress_bar=false",
-                    timeout=1800)
+        r = run_cli(
+            "train",
+            "demo/pick",
+            f"++data.datasets=[{{root: '{demo_dataset}', repo_id: local/demo_pick}}]",
+            f"++run.dir='{run}'",
+            f"trainer.max_steps={DEMO_TEST_STEPS}",
+            "trainer.enable_progress_bar=false",
+            timeout=1800,
+        )
         assert r.returncode == 0, r.stderr[-4000:]
     return policy
 
@@ -134,8 +174,15 @@ def demo_policy_dir(tmp_path_factory: pytest.TempPathFactory, demo_dataset: Path
 def tiny_policy_dir(tmp_path_factory: pytest.TempPathFactory, tiny_demo_dataset: Path) -> Path:
     """A 2-step policy (tiny backbone) through the real CLI: for plumbing tests, not for success."""
     run = tmp_path_factory.mktemp("tiny_run") / "run"
-    r = run_cli("train", "demo/pick", f"++data.datasets=[{{root: '{tiny_demo_dataset}', repo_id: local/demo_pick}}]",
-                f"++run.dir='{run}'", "trainer.max_steps=2", "backbone.preset=tiny", "trainer.enable_progress_bar=false")
+    r = run_cli(
+        "train",
+        "demo/pick",
+        f"++data.datasets=[{{root: '{tiny_demo_dataset}', repo_id: local/demo_pick}}]",
+        f"++run.dir='{run}'",
+        "trainer.max_steps=2",
+        "backbone.preset=tiny",
+        "trainer.enable_progress_bar=false",
+    )
     assert r.returncode == 0, r.stderr[-4000:]
     return run / "policy"
 
@@ -153,6 +200,14 @@ def libero_expert_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = _cache_dir(tmp_path_factory, "libero_expert_dataset")
     if not (root / "meta" / "info.json").exists():
         env = partial(LiberoEnv, LiberoConfig(suite="libero_goal", task_ids=[8], image_size=32))
-        record_dataset(env, root=root, repo_id="local/libero_goal_expert", episodes=1, seeds=range(0, 5), tasks=[8],
-                       progress=False, overwrite=True)
+        record_dataset(
+            env,
+            root=root,
+            repo_id="local/libero_goal_expert",
+            episodes=1,
+            seeds=range(0, 5),
+            tasks=[8],
+            progress=False,
+            overwrite=True,
+        )
     return root

@@ -15,8 +15,16 @@ def _data(ds: Path) -> str:
 
 
 def _train(ds: Path, runs: Path, *extra: str, site: Path | None = None):
-    return run_cli("train", "demo/pick", _data(ds), f"++run.root='{runs}'", "trainer.max_steps=2",
-                   "trainer.enable_progress_bar=false", *extra, site=site)
+    return run_cli(
+        "train",
+        "demo/pick",
+        _data(ds),
+        f"++run.root='{runs}'",
+        "trainer.max_steps=2",
+        "trainer.enable_progress_bar=false",
+        *extra,
+        site=site,
+    )
 
 
 def _no_run_dir(runs: Path) -> None:
@@ -98,11 +106,19 @@ def test_train_writes_run_dir(tiny_demo_dataset: Path, tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     r = _train(tiny_demo_dataset, runs)
     assert r.returncode == 0, r.stderr[-3000:]
-    result = json.loads(r.stdout[r.stdout.index("{"):])
+    result = json.loads(r.stdout[r.stdout.index("{") :])
     run = Path(result["run_dir"])
     assert run.parent.parent == runs
-    for rel in ("config.yaml", "config.json", "logs/metrics.csv", "checkpoints/latest", "policy/manifest.json",
-                "policy/model.safetensors", "policy/stats.json", "policy/assets/backbone"):
+    for rel in (
+        "config.yaml",
+        "config.json",
+        "logs/metrics.csv",
+        "checkpoints/latest",
+        "policy/manifest.json",
+        "policy/model.safetensors",
+        "policy/stats.json",
+        "policy/assets/backbone",
+    ):
         assert (run / rel).exists(), rel
     assert result["steps"] == 2
 
@@ -117,8 +133,15 @@ def test_train_with_plugin_head(tiny_demo_dataset: Path, tmp_path: Path, site_ex
 
 def test_plugin_recipe_trains(tiny_demo_dataset: Path, tmp_path: Path, site_example: Path) -> None:
     runs = tmp_path / "runs"
-    r = run_cli("train", "example/pick_pooled", _data(tiny_demo_dataset), f"++run.root='{runs}'",
-                "trainer.max_steps=2", "trainer.enable_progress_bar=false", site=site_example)
+    r = run_cli(
+        "train",
+        "example/pick_pooled",
+        _data(tiny_demo_dataset),
+        f"++run.root='{runs}'",
+        "trainer.max_steps=2",
+        "trainer.enable_progress_bar=false",
+        site=site_example,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert (next(runs.rglob("policy")) / "model.safetensors").exists()
 

@@ -9,8 +9,15 @@ import pytest
 
 from plug_vla.kinematics import PANDA_ARM_JOINTS, Kinematics, panda_urdf_path
 
-FRAMES = ("panda_link2", "panda_link5", "panda_link7", "panda_link8", "panda_hand", "panda_hand_tcp",
-          "panda_leftfinger")
+FRAMES = (
+    "panda_link2",
+    "panda_link5",
+    "panda_link7",
+    "panda_link8",
+    "panda_hand",
+    "panda_hand_tcp",
+    "panda_leftfinger",
+)
 
 
 def mujoco_panda():
@@ -73,8 +80,11 @@ def test_embodiment_derives_an_eef_state_from_joints() -> None:
     from plug_vla.kinematics import urdf_path
 
     arm = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll"]
-    cfg = SO100.Config(eef_from_joints=EefFromJoints(frame="gripper", urdf="so100", joint_names=arm,
-                                                     joint_dims=[0, 1, 2, 3, 4], scale=math.pi / 180))
+    cfg = SO100.Config(
+        eef_from_joints=EefFromJoints(
+            frame="gripper", urdf="so100", joint_names=arm, joint_dims=[0, 1, 2, 3, 4], scale=math.pi / 180
+        )
+    )
     emb = SO100(cfg)
     assert [k.key for k in emb.state_keys()] == ["observation.state", "observation.eef_pose"]
     assert emb.schema.state_dim == 6 + 3 + 6 and "observation.eef_pose" not in emb.dataset_keys()

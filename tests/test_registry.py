@@ -85,8 +85,11 @@ def test_strict_mode_fails_on_broken_plugin(site_broken: Path) -> None:
     assert "broken_head" in r.stderr and "plug-vla-test-broken" in r.stderr
     r = run_cli("--strict-plugins", "list", "heads", site=site_broken)
     assert r.returncode == 2
-    r = run_py("from plug_vla.registry import HEADS\nHEADS.get('oft')", site=site_broken,
-               env={"PLUG_VLA_STRICT_PLUGINS": "1"})
+    r = run_py(
+        "from plug_vla.registry import HEADS\nHEADS.get('oft')",
+        site=site_broken,
+        env={"PLUG_VLA_STRICT_PLUGINS": "1"},
+    )
     assert r.returncode != 0 and "strict plugin mode" in r.stderr
 
 

@@ -15,9 +15,18 @@ HOME = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 
 def joint_filter(**kw) -> SafetyFilter:
     kin = Kinematics.panda()
-    args = dict(dim=8, lower=[*kin.lower, 0.0], upper=[*kin.upper, 1.0], max_velocity=2.0, dt=0.1,
-                gripper_dims=[7], gripper_range=(0.0, 1.0), joint_dims=list(range(7)),
-                workspace_low=[0.2, -0.5, 0.05], workspace_high=[0.8, 0.5, 0.9])
+    args = dict(
+        dim=8,
+        lower=[*kin.lower, 0.0],
+        upper=[*kin.upper, 1.0],
+        max_velocity=2.0,
+        dt=0.1,
+        gripper_dims=[7],
+        gripper_range=(0.0, 1.0),
+        joint_dims=list(range(7)),
+        workspace_low=[0.2, -0.5, 0.05],
+        workspace_high=[0.8, 0.5, 0.9],
+    )
     cfg = SafetyConfig(**{**args, **kw})
     f = SafetyFilter(cfg, fk=kin.fk)
     f.reset(np.r_[HOME, 0.5], now=0.0)
@@ -72,8 +81,16 @@ def test_target_outside_the_workspace() -> None:
     assert res.rejected and res.interventions[0].kind == "workspace"
     np.testing.assert_array_equal(res.action, np.r_[HOME, 0.5])
     # an EEF command is clamped into the box
-    e = SafetyFilter(SafetyConfig(dim=4, command="eef", workspace_low=[0.2, -0.5, 0.05],
-                                  workspace_high=[0.8, 0.5, 0.9], gripper_dims=[3], watchdog_s=None))
+    e = SafetyFilter(
+        SafetyConfig(
+            dim=4,
+            command="eef",
+            workspace_low=[0.2, -0.5, 0.05],
+            workspace_high=[0.8, 0.5, 0.9],
+            gripper_dims=[3],
+            watchdog_s=None,
+        )
+    )
     e.reset(np.array([0.5, 0.0, 0.3, 1.0]))
     out = e.filter(np.array([1.2, 0.0, -0.1, 1.0]))
     assert out.accepted and out.action.tolist() == [0.8, 0.0, 0.05, 1.0]

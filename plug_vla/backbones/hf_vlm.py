@@ -730,17 +730,24 @@ class HFVLMBackbone(Backbone):
                 "attends bidirectionally, so the loss would see the answer"
             )
         if not len(prompts) == len(answers) == images.shape[0]:
-            raise ContractError(f"VLM batch: {images.shape[0]} images, {len(prompts)} prompts, {len(answers)} answers")
+            raise ContractError(
+                f"VLM batch: {images.shape[0]} images, {len(prompts)} prompts, {len(answers)} answers"
+            )
         dev = self.device
         mean, std = self.mean_std
         x = resize_images(images.to(dev), self.image_size, self.resize_mode, self.interpolation)
-        x = (x - torch.tensor(mean, device=dev).view(1, 3, 1, 1)) / torch.tensor(std, device=dev).view(1, 3, 1, 1)
+        x = (x - torch.tensor(mean, device=dev).view(1, 3, 1, 1)) / torch.tensor(std, device=dev).view(
+            1, 3, 1, 1
+        )
         pixels = x[:, None].to(self.vision_dtype)  # (B, 1 image, 3, H, W)
         end = self.tokenizer.eos_token or ""
         rows, labels = [], []
         for prompt, answer in zip(prompts, answers, strict=True):
-            pre = list(self.tokenizer(self.render_prompt(prompt, n_images=1),
-                                      add_special_tokens=self.add_special_tokens)["input_ids"])
+            pre = list(
+                self.tokenizer(
+                    self.render_prompt(prompt, n_images=1), add_special_tokens=self.add_special_tokens
+                )["input_ids"]
+            )
             ans = list(self.tokenizer(answer + end, add_special_tokens=False)["input_ids"])
             if self.image_token_id in ans:
                 raise ContractError(f"VLM answer {answer[:40]!r} contains the image token")

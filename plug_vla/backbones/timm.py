@@ -186,7 +186,9 @@ def sincos_2d(gh: int, gw: int, dim: int) -> Tensor:
     """Fixed 2D sine-cosine position codes (1, gh*gw, dim), as MAE initialises its grid."""
     quarter = max(dim // 4, 1)
     omega = 1.0 / (10000.0 ** (torch.arange(quarter, dtype=torch.float32) / quarter))
-    yy, xx = torch.meshgrid(torch.arange(gh, dtype=torch.float32), torch.arange(gw, dtype=torch.float32), indexing="ij")
+    yy, xx = torch.meshgrid(
+        torch.arange(gh, dtype=torch.float32), torch.arange(gw, dtype=torch.float32), indexing="ij"
+    )
     parts = []
     for pos in (yy.reshape(-1), xx.reshape(-1)):
         ang = pos[:, None] * omega[None]

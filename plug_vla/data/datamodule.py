@@ -46,7 +46,9 @@ class DatasetSpec:
     weight: float = 1.0
     episodes: list[int] | None = None  # restrict to these episodes before the train/val split
     embodiment: str | None = None  # key into the embodiments mapping (multi-embodiment training)
-    fetch: str | None = None  # how to get the dataset when ``root`` is missing ({path}: the root); errors show it
+    fetch: str | None = (
+        None  # how to get the dataset when ``root`` is missing ({path}: the root); errors show it
+    )
 
 
 @dataclass
@@ -133,9 +135,16 @@ class CachedFrames(Dataset):
     LeRobot's padding rule (indices clamped to the episode, ``<key>_is_pad`` beyond it).
     """
 
-    def __init__(self, ds: Any, keys: Sequence[str], cameras: Sequence[str], dataset_index: int,
-                 delta_timestamps: Mapping[str, Sequence[float]], max_bytes: int,
-                 video_backend: str | None = None) -> None:
+    def __init__(
+        self,
+        ds: Any,
+        keys: Sequence[str],
+        cameras: Sequence[str],
+        dataset_index: int,
+        delta_timestamps: Mapping[str, Sequence[float]],
+        max_bytes: int,
+        video_backend: str | None = None,
+    ) -> None:
         meta = ds.meta
         self.ds, self.video_backend = ds, video_backend
         self.dataset_index = dataset_index
@@ -160,8 +169,9 @@ class CachedFrames(Dataset):
         for _, sl in episodes:
             start[sl], end[sl] = sl.start, sl.stop
         self.ep_start, self.ep_end = torch.as_tensor(start), torch.as_tensor(end)
-        self.deltas = {k: torch.as_tensor([round(float(d) * self.fps) for d in v])
-                       for k, v in delta_timestamps.items()}
+        self.deltas = {
+            k: torch.as_tensor([round(float(d) * self.fps) for d in v]) for k, v in delta_timestamps.items()
+        }
         nbytes = sum(self.n * int(np.prod(self._shape(meta, c))) for c in cameras)
         if nbytes > max_bytes:
             raise MemoryError(
@@ -222,8 +232,15 @@ class HomogeneousBatchSampler(Sampler[list[int]]):
     the next iteration continue an epoch after its first ``skip`` batches (exact resume).
     """
 
-    def __init__(self, sizes: Sequence[int], weights: Sequence[float], batch_size: int, num_batches: int,
-                 seed: int = 0, shuffle: bool = True) -> None:
+    def __init__(
+        self,
+        sizes: Sequence[int],
+        weights: Sequence[float],
+        batch_size: int,
+        num_batches: int,
+        seed: int = 0,
+        shuffle: bool = True,
+    ) -> None:
         self.sizes, self.batch_size = list(sizes), batch_size
         self.num_batches, self.shuffle = num_batches, shuffle
         w = np.asarray(weights, dtype=np.float64)
@@ -272,8 +289,9 @@ class ResumableSampler(DistributedSampler):
     ``DistributedSampler`` Lightning leaves it alone instead of wrapping it.
     """
 
-    def __init__(self, weights: torch.Tensor, num_samples: int, seed: int = 0, num_replicas: int = 1,
-                 rank: int = 0) -> None:
+    def __init__(
+        self, weights: torch.Tensor, num_samples: int, seed: int = 0, num_replicas: int = 1, rank: int = 0
+    ) -> None:
         if not 0 <= rank < num_replicas:
             raise ValueError(f"rank {rank} not in [0, {num_replicas})")
         self.weights = torch.as_tensor(weights, dtype=torch.double)
@@ -318,8 +336,9 @@ class ResumableDataLoader(DataLoader):
     the iterator never draws from the global torch RNG (which the resumed run restores exactly).
     """
 
-    def __init__(self, *args: Any, position: Callable[[], int] | None = None, seed: int = 0,
-                 **kwargs: Any) -> None:
+    def __init__(
+        self, *args: Any, position: Callable[[], int] | None = None, seed: int = 0, **kwargs: Any
+    ) -> None:
         kwargs.setdefault("generator", torch.Generator().manual_seed(seed))
         super().__init__(*args, **kwargs)
         self.position = position
@@ -342,8 +361,14 @@ class ResumableDataLoader(DataLoader):
         s = self.resumable
         batches = int(self.position()) if self.position is not None else 0
         world = int(getattr(s, "num_replicas", 1))
-        return {"epoch": int(s.epoch), "batches": batches, "batch_size": self._batch(), "world_size": world,
-                "samples": batches * self._batch() * world, "seed": int(getattr(s, "seed", 0))}
+        return {
+            "epoch": int(s.epoch),
+            "batches": batches,
+            "batch_size": self._batch(),
+            "world_size": world,
+            "samples": batches * self._batch() * world,
+            "seed": int(getattr(s, "seed", 0)),
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         s = self.resumable
@@ -363,8 +388,12 @@ class ResumableDataLoader(DataLoader):
                 "are grouped differently and the run no longer matches an uninterrupted one batch for batch; "
                 "an optimizer step now sees %d samples instead of %d, and the LR schedule still counts "
                 "optimizer steps (%d batches per epoch instead of %d)",
-                ", ".join(changes), int(state["samples"]), int(state["epoch"]), per_step,
-                int(state["batch_size"]) * int(state["world_size"]), len(self),
+                ", ".join(changes),
+                int(state["samples"]),
+                int(state["epoch"]),
+                per_step,
+                int(state["batch_size"]) * int(state["world_size"]),
+                len(self),
                 (len(self) * per_step) // max(1, int(state["batch_size"]) * int(state["world_size"])),
             )
         s.resume(int(state["epoch"]), int(state["samples"]))
@@ -417,7 +446,9 @@ def llava_rows(items: Sequence[Mapping[str, Any]], path: Path) -> list[dict[str,
             image = image[0]
         for a, b in zip(turns[::2], turns[1::2], strict=False):
             if a.get("from") != "human" or b.get("from") != "gpt":
-                raise ContractError(f"{path}: item {i}: expected human/gpt turns, got {a.get('from')}/{b.get('from')}")
+                raise ContractError(
+                    f"{path}: item {i}: expected human/gpt turns, got {a.get('from')}/{b.get('from')}"
+                )
             prompt = str(a.get("value", "")).replace("<image>", "").strip()
             rows.append({"image": str(image), "prompt": prompt, "answer": str(b.get("value", ""))})
     return rows
@@ -502,12 +533,25 @@ class VLADataModule(L.LightningDataModule):
         dts = emb.delta_timestamps(meta.fps, self.horizon_for(emb))
         cameras = [cam.key for cam in emb.cameras()]
         if c.cache_decoded:
-            ds = LeRobotDataset(spec.repo_id, root=spec.root, episodes=episodes, tolerance_s=c.tolerance_s,
-                                video_backend=c.video_backend)
-            return CachedFrames(ds, emb.dataset_keys(), cameras, index, dts, c.cache_max_bytes,
-                                c.video_backend)
-        ds = LeRobotDataset(spec.repo_id, root=spec.root, episodes=episodes, delta_timestamps=dts,
-                            tolerance_s=c.tolerance_s, video_backend=c.video_backend, return_uint8=True)
+            ds = LeRobotDataset(
+                spec.repo_id,
+                root=spec.root,
+                episodes=episodes,
+                tolerance_s=c.tolerance_s,
+                video_backend=c.video_backend,
+            )
+            return CachedFrames(
+                ds, emb.dataset_keys(), cameras, index, dts, c.cache_max_bytes, c.video_backend
+            )
+        ds = LeRobotDataset(
+            spec.repo_id,
+            root=spec.root,
+            episodes=episodes,
+            delta_timestamps=dts,
+            tolerance_s=c.tolerance_s,
+            video_backend=c.video_backend,
+            return_uint8=True,
+        )
         return FrameSource(ds, emb.dataset_keys(), cameras, index)
 
     # -- Lightning hooks -------------------------------------------------------------------------
@@ -568,13 +612,25 @@ class VLADataModule(L.LightningDataModule):
         if c.mix == "batch":
             nb = max(1, total // c.batch_size)
             bs = HomogeneousBatchSampler(sizes, weights, c.batch_size, nb, seed=c.split_seed)
-            return ResumableDataLoader(concat, batch_sampler=bs, **resume, **self._loader_kwargs(c.num_workers))
+            return ResumableDataLoader(
+                concat, batch_sampler=bs, **resume, **self._loader_kwargs(c.num_workers)
+            )
         # per-frame weight w_d / n_d: dataset d gets share w_d of the samples whatever its size
-        per = torch.cat([torch.full((n,), w / n if n else 0.0, dtype=torch.double)
-                         for n, w in zip(sizes, weights, strict=True)])
+        per = torch.cat(
+            [
+                torch.full((n,), w / n if n else 0.0, dtype=torch.double)
+                for n, w in zip(sizes, weights, strict=True)
+            ]
+        )
         sampler = ResumableSampler(per, num_samples=total, seed=c.split_seed, num_replicas=world, rank=rank)
-        return ResumableDataLoader(concat, batch_size=c.batch_size, sampler=sampler, drop_last=c.drop_last,
-                                   **resume, **self._loader_kwargs(c.num_workers))
+        return ResumableDataLoader(
+            concat,
+            batch_size=c.batch_size,
+            sampler=sampler,
+            drop_last=c.drop_last,
+            **resume,
+            **self._loader_kwargs(c.num_workers),
+        )
 
     def train_dataloader(self) -> Any:
         loader = self.vla_train_dataloader()
@@ -595,8 +651,9 @@ class VLADataModule(L.LightningDataModule):
             nb = sum(math.ceil(n / c.batch_size) for n in sizes)
             bs = HomogeneousBatchSampler(sizes, [1.0] * len(sizes), c.batch_size, nb, shuffle=False)
             return DataLoader(concat, batch_sampler=bs, **self._loader_kwargs(min(c.num_workers, 1)))
-        return DataLoader(concat, batch_size=c.batch_size, shuffle=False,
-                          **self._loader_kwargs(min(c.num_workers, 1)))
+        return DataLoader(
+            concat, batch_size=c.batch_size, shuffle=False, **self._loader_kwargs(min(c.num_workers, 1))
+        )
 
     def vlm_dataloader(self) -> DataLoader:
         v = self.config.vlm
@@ -609,8 +666,14 @@ class VLADataModule(L.LightningDataModule):
             out["loss_scale"] = scale
             return out
 
-        return DataLoader(ds, batch_size=v.batch_size, shuffle=True, drop_last=True, collate_fn=collate,
-                          **self._loader_kwargs(v.num_workers))
+        return DataLoader(
+            ds,
+            batch_size=v.batch_size,
+            shuffle=True,
+            drop_last=True,
+            collate_fn=collate,
+            **self._loader_kwargs(v.num_workers),
+        )
 
     def state_dict(self) -> dict[str, Any]:
         """The split is part of the experiment: saved with checkpoints, so a resume keeps it."""
@@ -620,8 +683,11 @@ class VLADataModule(L.LightningDataModule):
         """Resuming with another split would leak val episodes into training: say so loudly."""
         self.setup()
         if state.get("val_episodes") not in (None, self.val_episodes):
-            log.warning("the checkpoint's val episodes %s differ from this run's %s (datasets or seed "
-                        "changed)", state.get("val_episodes"), self.val_episodes)
+            log.warning(
+                "the checkpoint's val episodes %s differ from this run's %s (datasets or seed changed)",
+                state.get("val_episodes"),
+                self.val_episodes,
+            )
 
     def tasks(self) -> list[str]:
         """Every instruction string of every dataset (backbones fit their text vocabulary on these)."""
@@ -636,10 +702,13 @@ class VLADataModule(L.LightningDataModule):
     def describe(self) -> str:
         self.setup()
         lines = []
-        for spec, tr, va, ts in zip(self.config.datasets, self.train_episodes, self.val_episodes,
-                                    self.train_sources, strict=True):
-            lines.append(f"{spec.repo_id}: weight {spec.weight}, train {len(tr)} episodes "
-                         f"({len(ts)} frames), val {len(va)} episodes {va}")
+        for spec, tr, va, ts in zip(
+            self.config.datasets, self.train_episodes, self.val_episodes, self.train_sources, strict=True
+        ):
+            lines.append(
+                f"{spec.repo_id}: weight {spec.weight}, train {len(tr)} episodes "
+                f"({len(ts)} frames), val {len(va)} episodes {va}"
+            )
         return "\n".join(lines)
 
 

@@ -114,8 +114,13 @@ def _jobs(seeds: Iterable[int], tasks: Sequence[int] | None) -> Iterator[tuple[i
         yield int(seed), (None if not tasks else int(tasks[k % len(tasks)]))
 
 
-def _episodes(env: SimEnv, env_factory: Callable[[], SimEnv], jobs: Iterator[tuple[int, int | None]],
-              workers: int, timing: list[float]) -> Iterator[Episode]:
+def _episodes(
+    env: SimEnv,
+    env_factory: Callable[[], SimEnv],
+    jobs: Iterator[tuple[int, int | None]],
+    workers: int,
+    timing: list[float],
+) -> Iterator[Episode]:
     """Rollouts in seed order, in this process or in a spawn pool with a bounded queue of jobs."""
     if workers > 1:
         try:
@@ -136,7 +141,9 @@ def _episodes(env: SimEnv, env_factory: Callable[[], SimEnv], jobs: Iterator[tup
         return
     # spawn, not fork: a forked GL / torch state is unsafe, and the factory must pickle anyway
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(env_factory,)) as pool:
+    with ProcessPoolExecutor(
+        workers, mp_context=ctx, initializer=_init_worker, initargs=(env_factory,)
+    ) as pool:
         pending: deque[Future[tuple[Episode, float]]] = deque()
         for seed, task in itertools.islice(jobs, 2 * workers):
             pending.append(pool.submit(_worker_rollout, seed, task))

@@ -70,8 +70,15 @@ class _Acc:
         std = np.sqrt(np.maximum(self.ss / n - mean * mean, 0.0))
         allv = self.sample.astype(np.float64)
         q01, q99 = np.nanquantile(allv, 0.01, axis=0), np.nanquantile(allv, 0.99, axis=0)
-        return {"mean": mean, "std": std, "min": self.lo, "max": self.hi, "q01": q01, "q99": q99,
-                "count": np.atleast_1d(self.n[..., 0])}
+        return {
+            "mean": mean,
+            "std": std,
+            "min": self.lo,
+            "max": self.hi,
+            "q01": q01,
+            "q99": q99,
+            "count": np.atleast_1d(self.n[..., 0]),
+        }
 
 
 def _datasets(dataset: Any) -> list[Any]:
@@ -150,8 +157,10 @@ def model_space_stats(
         cols = vector_columns(ds, read)
         if derived:  # e.g. an EEF pose from joints: derived exactly as encode derives it
             tens = embodiment.derive({k: torch.from_numpy(v) for k, v in cols.items()})
-            cols |= {k: torch.as_tensor(tens[k]).double().reshape(len(cols["episode_index"]), -1).numpy()
-                     for k in derived}
+            cols |= {
+                k: torch.as_tensor(tens[k]).double().reshape(len(cols["episode_index"]), -1).numpy()
+                for k in derived
+            }
         for key in cols_needed:
             bad = ~np.isfinite(cols[key]).all(-1)
             if bad.any():
@@ -174,8 +183,15 @@ def model_space_stats(
     return out
 
 
-def _accumulate(emb: Embodiment, group: str, vk: VectorKey, cols: Mapping[str, np.ndarray], sl: slice,
-                horizon: int, acc: _Acc) -> None:
+def _accumulate(
+    emb: Embodiment,
+    group: str,
+    vk: VectorKey,
+    cols: Mapping[str, np.ndarray],
+    sl: slice,
+    horizon: int,
+    acc: _Acc,
+) -> None:
     x = cols[vk.key][sl]
     chunked = group == "action" and (vk.relative_to is not None or vk.stepwise)
     with torch.no_grad():

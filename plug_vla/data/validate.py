@@ -48,8 +48,10 @@ class DatasetError(ValueError):
     def __init__(self, problems: Mapping[str, list[Problem]]) -> None:
         self.problems = dict(problems)
         n = sum(len(v) for v in self.problems.values())
-        lines = [f"{n} dataset problem(s); training did not start (plug-vla data validate <root> lists them; "
-                 "data.validate=false skips this check):"]
+        lines = [
+            f"{n} dataset problem(s); training did not start (plug-vla data validate <root> lists them; "
+            "data.validate=false skips this check):"
+        ]
         for name, probs in self.problems.items():
             lines += [f"  {name}: {p}" for p in probs]
         super().__init__("\n".join(lines))
@@ -60,8 +62,9 @@ def check_datasets(data: Any, embodiment: Embodiment) -> None:
     problem. Model-space stats are left to the datamodule, which computes them anyway."""
     found: dict[str, list[Problem]] = {}
     for spec in data.datasets:
-        probs = validate(spec.root, spec.repo_id, embodiment=embodiment, tolerance_s=data.tolerance_s,
-                         model_stats=False)
+        probs = validate(
+            spec.root, spec.repo_id, embodiment=embodiment, tolerance_s=data.tolerance_s, model_stats=False
+        )
         if probs:
             found[f"dataset {spec.repo_id} ({spec.root})"] = probs
     if found:
@@ -98,8 +101,11 @@ class DatasetFiles:
         return [k for k, f in self.features.items() if f.get("dtype") == "video"]
 
     def vector_keys(self) -> list[str]:
-        return [k for k, f in self.features.items()
-                if f.get("dtype", "").startswith("float") and k not in NON_VECTOR]
+        return [
+            k
+            for k, f in self.features.items()
+            if f.get("dtype", "").startswith("float") and k not in NON_VECTOR
+        ]
 
     def all_episodes(self) -> tuple[int, ...]:
         return tuple(int(e) for e in self.episodes["episode_index"]) if len(self.episodes) else ()
@@ -124,8 +130,11 @@ def load_files(root: str | Path) -> DatasetFiles:
     tasks_p = root / "meta" / "tasks.parquet"
     tasks = pd.read_parquet(tasks_p) if tasks_p.is_file() else pd.DataFrame({"task_index": []})
     ep_files = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
-    episodes = (pd.concat([pd.read_parquet(f) for f in ep_files], ignore_index=True) if ep_files
-                else pd.DataFrame({"episode_index": []}))
+    episodes = (
+        pd.concat([pd.read_parquet(f) for f in ep_files], ignore_index=True)
+        if ep_files
+        else pd.DataFrame({"episode_index": []})
+    )
     return DatasetFiles(root, info, stats, tasks, episodes)
 
 
@@ -172,8 +181,7 @@ def inspect(root: str | Path, repo_id: str | None = None) -> str:
     ]
     if lengths.size:
         lines.append(
-            f"  episode length min {lengths.min()} / mean {lengths.mean():.1f} / "
-            f"max {lengths.max()}"
+            f"  episode length min {lengths.min()} / mean {lengths.mean():.1f} / max {lengths.max()}"
         )
     lines.append("  features:")
     for k, ft in f.features.items():
@@ -192,8 +200,13 @@ def inspect(root: str | Path, repo_id: str | None = None) -> str:
     return "\n".join(lines)
 
 
-def validate(root: str | Path, repo_id: str | None = None, embodiment: Embodiment | str | None = None,
-             tolerance_s: float = 1e-4, model_stats: bool = True) -> list[Problem]:
+def validate(
+    root: str | Path,
+    repo_id: str | None = None,
+    embodiment: Embodiment | str | None = None,
+    tolerance_s: float = 1e-4,
+    model_stats: bool = True,
+) -> list[Problem]:
     """Every problem found, each naming its key and episodes; an empty list means ready to train.
 
     embodiment: check its declared cameras and vector slices against the dataset, restrict the
@@ -228,15 +241,27 @@ def _check_declared(emb: Embodiment, feats: Mapping[str, Any], every: tuple[int,
         if c.key not in feats:
             if not c.optional and not getattr(emb.config, "allow_missing_cameras", False):
                 have = [k for k, ft in feats.items() if ft.get("dtype") in ("video", "image")]
-                out.append(Problem("missing_camera", c.key, every,
-                                   f"{emb.name} camera {c.name!r} is not in the dataset (cameras: {have})"))
+                out.append(
+                    Problem(
+                        "missing_camera",
+                        c.key,
+                        every,
+                        f"{emb.name} camera {c.name!r} is not in the dataset (cameras: {have})",
+                    )
+                )
             continue
         stored = tuple(int(x) for x in feats[c.key].get("shape", []))
         hwc = (c.shape[1], c.shape[2], c.shape[0])
         if stored not in (hwc, tuple(c.shape)):
-            out.append(Problem("shape", c.key, every,
-                               f"stored {stored} (H, W, C), {emb.name} camera {c.name!r} declares {hwc} "
-                               "(set image_shapes in the embodiment config)"))
+            out.append(
+                Problem(
+                    "shape",
+                    c.key,
+                    every,
+                    f"stored {stored} (H, W, C), {emb.name} camera {c.name!r} declares {hwc} "
+                    "(set image_shapes in the embodiment config)",
+                )
+            )
     for group, keys in (("state", emb.state_keys()), ("action", emb.action_keys())):
         for vk in keys:
             if vk.key in derived:
@@ -247,9 +272,15 @@ def _check_declared(emb: Embodiment, feats: Mapping[str, Any], every: tuple[int,
                 continue
             width = int(np.prod(feats[vk.key].get("shape", [1])))
             if width < vk.start + vk.dim:
-                out.append(Problem("shape", vk.key, every,
-                                   f"{width} dims stored, {emb.name} {group} slice {vk.slice_name} needs "
-                                   f"{vk.start + vk.dim}"))
+                out.append(
+                    Problem(
+                        "shape",
+                        vk.key,
+                        every,
+                        f"{width} dims stored, {emb.name} {group} slice {vk.slice_name} needs "
+                        f"{vk.start + vk.dim}",
+                    )
+                )
     return out
 
 
@@ -273,16 +304,25 @@ def _check_rows(f: DatasetFiles, emb: Embodiment | None, tol: float) -> list[Pro
         if len(k) and not np.array_equal(k, np.arange(k[0], k[0] + len(k))):
             gap_eps.append(int(e))
     if drift_eps:
-        out.append(Problem("timestamp", "timestamp", tuple(drift_eps),
-                           f"frame timestamps drift from frame_index / fps ({f.fps} fps) by up to "
-                           f"{worst:.4f} s "
-                           f"(tolerance {tol} s); video frames would be fetched at the wrong times"))
+        out.append(
+            Problem(
+                "timestamp",
+                "timestamp",
+                tuple(drift_eps),
+                f"frame timestamps drift from frame_index / fps ({f.fps} fps) by up to "
+                f"{worst:.4f} s "
+                f"(tolerance {tol} s); video frames would be fetched at the wrong times",
+            )
+        )
     if gap_eps:
         out.append(Problem("frame_index", "frame_index", tuple(gap_eps), "frame_index is not contiguous"))
     if "length" in f.episodes:
         counts = pd.Series(ep).value_counts()
-        bad = [int(r.episode_index) for r in f.episodes.itertuples()
-               if int(counts.get(int(r.episode_index), 0)) != int(r.length)]
+        bad = [
+            int(r.episode_index)
+            for r in f.episodes.itertuples()
+            if int(counts.get(int(r.episode_index), 0)) != int(r.length)
+        ]
         if bad:
             msg = "episode length in metadata != rows in data"
             out.append(Problem("length", "meta/episodes", tuple(bad), msg))
@@ -330,8 +370,11 @@ def _check_stats(f: DatasetFiles, emb: Embodiment | None, every: tuple[int, ...]
         if st is None:
             out.append(Problem("stats_nan", k, (), "no entry in meta/stats.json"))
             continue
-        nonfin = [n for n in ("mean", "std", "min", "max", "q01", "q99") if n in st
-                  and not np.isfinite(np.asarray(st[n], dtype=np.float64)).all()]
+        nonfin = [
+            n
+            for n in ("mean", "std", "min", "max", "q01", "q99")
+            if n in st and not np.isfinite(np.asarray(st[n], dtype=np.float64)).all()
+        ]
         if nonfin:
             eps = _episodes_with_nonfinite_stats(f, k)
             out.append(Problem("stats_nan", k, eps or every, f"meta/stats.json {nonfin} hold NaN or Inf"))
@@ -341,9 +384,15 @@ def _check_stats(f: DatasetFiles, emb: Embodiment | None, every: tuple[int, ...]
         check = range(len(std)) if dims is None else dims
         zero = [d for d in check if std[d] <= 1e-12]
         if zero:
-            out.append(Problem("zero_variance", k, every,
-                               f"zero variance in dims {zero}: normalizing them divides by zero "
-                               "(skip_norm_dims or a fixed range if they are meant to be constant)"))
+            out.append(
+                Problem(
+                    "zero_variance",
+                    k,
+                    every,
+                    f"zero variance in dims {zero}: normalizing them divides by zero "
+                    "(skip_norm_dims or a fixed range if they are meant to be constant)",
+                )
+            )
     return out
 
 
@@ -366,8 +415,14 @@ def _check_tasks(f: DatasetFiles) -> list[Problem]:
     ep, ti = tab["episode_index"].to_numpy(), tab["task_index"].to_numpy()
     missing = ~np.isin(ti, list(known_idx))
     if missing.any():
-        out.append(Problem("missing_task", "task_index", tuple(np.unique(ep[missing]).tolist()),
-                           f"task_index {sorted(set(ti[missing].tolist()))} not in meta/tasks.parquet"))
+        out.append(
+            Problem(
+                "missing_task",
+                "task_index",
+                tuple(np.unique(ep[missing]).tolist()),
+                f"task_index {sorted(set(ti[missing].tolist()))} not in meta/tasks.parquet",
+            )
+        )
     if "tasks" in f.episodes:
         bad, empty = [], []
         for e, ts in zip(f.episodes["episode_index"], f.episodes["tasks"], strict=True):
@@ -424,8 +479,13 @@ def _check_model_stats(root: str | Path, repo_id: str | None, emb: Embodiment) -
     return []
 
 
-def stats(root: str | Path, repo_id: str | None = None, embodiment: Embodiment | str | None = None,
-          horizon: int | None = None, as_json: bool = False) -> str:
+def stats(
+    root: str | Path,
+    repo_id: str | None = None,
+    embodiment: Embodiment | str | None = None,
+    horizon: int | None = None,
+    as_json: bool = False,
+) -> str:
     """Dataset stats (meta/stats.json), or with an embodiment the model-space stats it will use."""
     emb = _resolve(embodiment)
     if emb is None:

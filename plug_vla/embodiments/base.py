@@ -213,8 +213,12 @@ class Embodiment:
     @property
     def schema(self) -> Schema:
         cams = tuple(
-            CameraSpec(c.name, c.key, tuple(c.shape),  # type: ignore[arg-type]
-                       c.optional or self.config.allow_missing_cameras)
+            CameraSpec(
+                c.name,
+                c.key,
+                tuple(c.shape),  # type: ignore[arg-type]
+                c.optional or self.config.allow_missing_cameras,
+            )
             for c in self.cameras()
         )
         return Schema(cams, self.model_state_dim, self.model_action_dim, self.config.embodiment_id)
@@ -317,8 +321,14 @@ class Embodiment:
             ref = ref.unsqueeze(-2)
         return ref
 
-    def _vector(self, group: str, keys: Sequence[VectorKey], raw: Mapping[str, Tensor], normalize: bool,
-                state_raw: Mapping[str, Tensor] | None = None) -> Tensor:
+    def _vector(
+        self,
+        group: str,
+        keys: Sequence[VectorKey],
+        raw: Mapping[str, Tensor],
+        normalize: bool,
+        state_raw: Mapping[str, Tensor] | None = None,
+    ) -> Tensor:
         parts = []
         norms = self.require_stats() if normalize else {}
         for vk in keys:
@@ -346,15 +356,18 @@ class Embodiment:
         """
         acts = {k: torch.as_tensor(v).float() for k, v in raw_actions.items()}
         refs = {k: torch.as_tensor(v).float() for k, v in state_raw.items()}
-        return self._pad(self._vector("action", self.action_keys(), acts, True, refs), self.config.pad_action_dim)
+        return self._pad(
+            self._vector("action", self.action_keys(), acts, True, refs), self.config.pad_action_dim
+        )
 
     def _pad(self, x: Tensor, width: int | None) -> Tensor:
         if width is None or x.shape[-1] >= width:
             return x
         return torch.nn.functional.pad(x, (0, width - x.shape[-1]))
 
-    def _images(self, raw: Mapping[str, Any], batch: int, device: torch.device,
-                from_env: bool = False) -> tuple[dict, dict]:
+    def _images(
+        self, raw: Mapping[str, Any], batch: int, device: torch.device, from_env: bool = False
+    ) -> tuple[dict, dict]:
         images, masks = {}, {}
         for c in self.cameras():
             if c.key not in raw:
@@ -384,8 +397,9 @@ class Embodiment:
             masks[c.name] = torch.ones(img.shape[0], dtype=torch.bool, device=img.device)
         return images, masks
 
-    def encode(self, batch: Mapping[str, Any], *, with_target: bool = True,
-               _from_env: bool = False) -> tuple[Observation, ActionTarget | None]:
+    def encode(
+        self, batch: Mapping[str, Any], *, with_target: bool = True, _from_env: bool = False
+    ) -> tuple[Observation, ActionTarget | None]:
         """A collated batch of dataset rows -> (Observation, ActionTarget)."""
         batch = self.derive(batch)
         refs = {k.key for k in self.state_keys()}
@@ -549,8 +563,16 @@ class JointSpaceEmbodiment(Embodiment):
         for d in range(1, self.dof + 1):
             if d == self.dof or (d in self.gripper_dims) != (start in self.gripper_dims):
                 grip = start in self.gripper_dims
-                keys.append(VectorKey(c.action_key, d - start, c.norm, start=start,
-                                      relative_to=None if grip else c.state_key, stepwise=False))
+                keys.append(
+                    VectorKey(
+                        c.action_key,
+                        d - start,
+                        c.norm,
+                        start=start,
+                        relative_to=None if grip else c.state_key,
+                        stepwise=False,
+                    )
+                )
                 start = d
         return keys
 
@@ -565,7 +587,10 @@ class DeclaredConfig(EmbodimentConfig):
 
 
 NORM_ALIASES: dict[str, str] = {
-    "mean/std": "mean_std", "z-score": "mean_std", "min/max": "min_max", "q01/q99": "q01_q99",
+    "mean/std": "mean_std",
+    "z-score": "mean_std",
+    "min/max": "min_max",
+    "q01/q99": "q01_q99",
     "none": "identity",
 }
 

@@ -55,8 +55,18 @@ class R1ProEefTorso(Embodiment):
         keys: list[VectorKey] = []
         for arm in ARMS:
             rel = f"{sp}{arm}_ee_pose" if action and c.relative_pose else None
-            keys.append(VectorKey(f"{prefix}{arm}_ee_pose", 7, c.norm, rotation="quat_xyzw", rot_start=3,
-                                  relative_to=rel, relative_mode="se3", stepwise=step))
+            keys.append(
+                VectorKey(
+                    f"{prefix}{arm}_ee_pose",
+                    7,
+                    c.norm,
+                    rotation="quat_xyzw",
+                    rot_start=3,
+                    relative_to=rel,
+                    relative_mode="se3",
+                    stepwise=step,
+                )
+            )
             keys.append(VectorKey(f"{prefix}{arm}_gripper", 1, "fixed", fixed_range=grip))
         rel = f"{sp}torso" if action and c.relative_torso else None
         keys.append(VectorKey(f"{prefix}torso", 4, c.norm, relative_to=rel, stepwise=step))

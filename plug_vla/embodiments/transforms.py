@@ -67,8 +67,15 @@ class Normalizer:
     Stats of shape (H, D) normalize each chunk step separately (stepwise action normalization).
     """
 
-    def __init__(self, key: str, mode: NormMode, stats: Mapping[str, object] | None, dim: int,
-                 skip_dims: tuple[int, ...] = (), fixed_range: tuple[float, float] | None = None) -> None:
+    def __init__(
+        self,
+        key: str,
+        mode: NormMode,
+        stats: Mapping[str, object] | None,
+        dim: int,
+        skip_dims: tuple[int, ...] = (),
+        fixed_range: tuple[float, float] | None = None,
+    ) -> None:
         self.key, self.mode, self.dim = key, mode, dim
         shift, scale = np.zeros(dim), np.ones(dim)
         if mode == "fixed":
@@ -127,9 +134,15 @@ def quat_to_matrix(q: Tensor, order: Literal["xyzw", "wxyz"] = "xyzw") -> Tensor
     w, x, y, z = w / n, x / n, y / n, z / n
     return torch.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - z * w),
+            2 * (x * z + y * w),
+            2 * (x * y + z * w),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - x * w),
+            2 * (x * z - y * w),
+            2 * (y * z + x * w),
+            1 - 2 * (x * x + y * y),
         ],
         dim=-1,
     ).reshape(*q.shape[:-1], 3, 3)
@@ -183,9 +196,15 @@ def euler_xyz_to_matrix(e: Tensor) -> Tensor:
     cr, sr, cp, sp, cy, sy = r.cos(), r.sin(), p.cos(), p.sin(), y.cos(), y.sin()
     return torch.stack(
         [
-            cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
-            sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
-            -sp, cp * sr, cp * cr,
+            cy * cp,
+            cy * sp * sr - sy * cr,
+            cy * sp * cr + sy * sr,
+            sy * cp,
+            sy * sp * sr + cy * cr,
+            sy * sp * cr - cy * sr,
+            -sp,
+            cp * sr,
+            cp * cr,
         ],
         -1,
     ).reshape(*e.shape[:-1], 3, 3)
@@ -258,8 +277,13 @@ def _split(x: Tensor, repr: RotationRepr, rot_start: int) -> tuple[Tensor, Tenso
     return x[..., :rot_start], to_matrix(x[..., rot_start : rot_start + n], repr), x[..., rot_start + n :]
 
 
-def to_model(x: Tensor, repr: RotationRepr | None, rot_start: int = 0, ref: Tensor | None = None,
-             mode: RelativeMode = "delta") -> Tensor:
+def to_model(
+    x: Tensor,
+    repr: RotationRepr | None,
+    rot_start: int = 0,
+    ref: Tensor | None = None,
+    mode: RelativeMode = "delta",
+) -> Tensor:
     """Raw vector -> model space (before normalization): rotation to 6D, optionally relative to ``ref``.
 
     ``delta``: plain differences, and for the rotation R_ref^T R (a difference of quaternions or
@@ -284,8 +308,13 @@ def to_model(x: Tensor, repr: RotationRepr | None, rot_start: int = 0, ref: Tens
     return torch.cat([a, matrix_to_6d(r), b], -1)
 
 
-def from_model(m: Tensor, repr: RotationRepr | None, rot_start: int = 0, ref: Tensor | None = None,
-               mode: RelativeMode = "delta") -> Tensor:
+def from_model(
+    m: Tensor,
+    repr: RotationRepr | None,
+    rot_start: int = 0,
+    ref: Tensor | None = None,
+    mode: RelativeMode = "delta",
+) -> Tensor:
     """Exact inverse of :func:`to_model` (6D is re-orthonormalized, so any 6D decodes to a rotation)."""
     if repr is None:
         return m if ref is None else m + ref

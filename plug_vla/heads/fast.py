@@ -244,7 +244,9 @@ class FastHead(Head):
         source = assets if FastTokenizer.exists(assets) else config.tokenizer
         if source is not None:
             if not FastTokenizer.exists(source):
-                raise ContractError(f"head.tokenizer: no fitted FAST tokenizer in {source} (plug-vla tokenizer fit)")
+                raise ContractError(
+                    f"head.tokenizer: no fitted FAST tokenizer in {source} (plug-vla tokenizer fit)"
+                )
             tok = FastTokenizer.load(source)
             if (tok.horizon, tok.action_dim) != (h, d):
                 raise ContractError(

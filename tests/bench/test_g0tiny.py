@@ -23,7 +23,16 @@ def run(script: str, tmp_path: Path, *args: str) -> dict:
 
 
 def test_infer_tiny(tmp_path: Path) -> None:
-    res = run("g0tiny_infer.py", tmp_path, "--warmup", "0", "--iters", "2", "--variants", "policy,eager,stage,stage_math")
+    res = run(
+        "g0tiny_infer.py",
+        tmp_path,
+        "--warmup",
+        "0",
+        "--iters",
+        "2",
+        "--variants",
+        "policy,eager,stage,stage_math",
+    )
     par = res["parity"]
     assert par["pass"]
     assert max(par["engine_fp32_vs_lerobot_fp32"] + par["policy_fp32_vs_lerobot_fp32"]) < 1e-5

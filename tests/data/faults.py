@@ -27,8 +27,9 @@ def set_column(table: pa.Table, name: str, values: list, type_: pa.DataType | No
     return table.set_column(i, pa.field(name, t), pa.array(values, t))
 
 
-def edit_row_vectors(root: Path, key: str, episode: int, fn: Callable[[list[float], int], list[float]],
-                     ragged: bool = False) -> None:
+def edit_row_vectors(
+    root: Path, key: str, episode: int, fn: Callable[[list[float], int], list[float]], ragged: bool = False
+) -> None:
     """fn(row values, frame_index) -> new values for every row of ``episode``; ragged keeps a list type."""
 
     def go(t: pa.Table) -> pa.Table:

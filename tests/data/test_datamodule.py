@@ -26,8 +26,9 @@ H = 4
 
 def dm_for(roots, emb, **kw) -> VLADataModule:
     specs = [r if isinstance(r, DatasetSpec) else DatasetSpec("t", str(r)) for r in roots]
-    cfg = DataConfig(datasets=specs, batch_size=kw.pop("batch_size", 4), horizon=H,
-                     num_workers=kw.pop("workers", 0), **kw)
+    cfg = DataConfig(
+        datasets=specs, batch_size=kw.pop("batch_size", 4), horizon=H, num_workers=kw.pop("workers", 0), **kw
+    )
     return VLADataModule(cfg, emb)
 
 
@@ -88,8 +89,13 @@ def test_split_by_episode(write) -> None:
 
 def test_weighted_mixing_follows_weights_not_sizes(libero_root, write) -> None:
     small, big = libero_root, write(libero(), "libero-big", episodes=4, frames=10, seed=1)
-    dm = dm_for([DatasetSpec("a", str(small), weight=3.0), DatasetSpec("b", str(big), weight=1.0)], libero(),
-                val_fraction=0.0, cache_decoded=True, samples_per_epoch=4000)
+    dm = dm_for(
+        [DatasetSpec("a", str(small), weight=3.0), DatasetSpec("b", str(big), weight=1.0)],
+        libero(),
+        val_fraction=0.0,
+        cache_decoded=True,
+        samples_per_epoch=4000,
+    )
     loader = dm.vla_train_dataloader()
     idx = np.fromiter(iter(loader.sampler), dtype=np.int64)
     share_small = float((idx < 20).mean())  # ConcatDataset: the first 20 frames are dataset a
@@ -101,10 +107,19 @@ def test_weighted_mixing_follows_weights_not_sizes(libero_root, write) -> None:
 def test_homogeneous_batches_for_two_embodiments(libero_root, write) -> None:
     emb_a, emb_b = libero(), koch()
     root_b = write(emb_b, "koch")
-    cfg = DataConfig(datasets=[DatasetSpec("a", str(libero_root), embodiment="libero"),
-                               DatasetSpec("b", str(root_b), embodiment="koch", weight=2.0)],
-                     batch_size=4, horizon=H, num_workers=0, val_fraction=0.0, cache_decoded=True,
-                     mix="batch", samples_per_epoch=40)
+    cfg = DataConfig(
+        datasets=[
+            DatasetSpec("a", str(libero_root), embodiment="libero"),
+            DatasetSpec("b", str(root_b), embodiment="koch", weight=2.0),
+        ],
+        batch_size=4,
+        horizon=H,
+        num_workers=0,
+        val_fraction=0.0,
+        cache_decoded=True,
+        mix="batch",
+        samples_per_epoch=40,
+    )
     dm = VLADataModule(cfg, {"libero": emb_a, "koch": emb_b})
     by_index = {0: emb_a, 1: emb_b}
     seen = set()
@@ -133,8 +148,9 @@ def test_vlm_cotraining_batches(libero_root, tmp_path) -> None:
         write_png(torch.randint(0, 255, (3, 20 + i, 24), dtype=torch.uint8), str(tmp_path / f"im{i}.png"))
         rows.append({"image": f"im{i}.png", "prompt": f"what is {i}?", "answer": f"thing {i}"})
     (tmp_path / "vlm.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
-    vlm = VLMCotrainConfig(path=str(tmp_path / "vlm.jsonl"), batch_size=2, loss_scale=0.1,
-                           image_size=(16, 16))
+    vlm = VLMCotrainConfig(
+        path=str(tmp_path / "vlm.jsonl"), batch_size=2, loss_scale=0.1, image_size=(16, 16)
+    )
     dm = dm_for([libero_root], libero(), val_fraction=0.0, cache_decoded=True, vlm=vlm)
     dm.setup()
     combined = dm.train_dataloader()

@@ -101,8 +101,16 @@ def test_failures_are_counted_and_optionally_written(tmp_path: Path) -> None:
     with pytest.warns(UserWarning, match="wrote 0 of 2"):
         rep = record_dataset(short, tmp_path / "a", REPO, episodes=2, seeds=[1, 2, 3], progress=False)
     assert (rep.episodes_written, rep.episodes_tried, rep.seeds_failed) == (0, 3, [1, 2, 3])
-    rep = record_dataset(short, tmp_path / "b", REPO, episodes=2, seeds=[1, 2, 3], tasks=[1],
-                         only_success=False, progress=False)
+    rep = record_dataset(
+        short,
+        tmp_path / "b",
+        REPO,
+        episodes=2,
+        seeds=[1, 2, 3],
+        tasks=[1],
+        only_success=False,
+        progress=False,
+    )
     assert rep.seeds_written == [1, 2] and rep.frames == 8 and rep.expert_success_rate == 0.0
     assert set(rep.per_task) == {"pick up the blue cube"}
     with pytest.raises(FileExistsError):
@@ -111,8 +119,9 @@ def test_failures_are_counted_and_optionally_written(tmp_path: Path) -> None:
 
 def test_worker_processes_write_the_same_data(recorded: tuple[Path, RecordReport], tmp_path: Path) -> None:
     root, _ = recorded
-    rep = record_dataset(MujocoPickEnv, tmp_path / "w", REPO, episodes=2, seeds=range(40, 50), workers=2,
-                         progress=False)
+    rep = record_dataset(
+        MujocoPickEnv, tmp_path / "w", REPO, episodes=2, seeds=range(40, 50), workers=2, progress=False
+    )
     assert rep.seeds_written == [40, 41]
     one, two = load(root), load(tmp_path / "w")
     n = two.num_frames
@@ -124,6 +133,13 @@ def test_worker_processes_write_the_same_data(recorded: tuple[Path, RecordReport
 
 def test_an_unpicklable_factory_falls_back_to_this_process(tmp_path: Path) -> None:
     with pytest.warns(UserWarning, match="does not pickle"):
-        rep = record_dataset(lambda: MujocoPickEnv(MujocoPickConfig(image_size=32)), tmp_path / "l", REPO,
-                             episodes=1, seeds=[3], workers=2, progress=False)
+        rep = record_dataset(
+            lambda: MujocoPickEnv(MujocoPickConfig(image_size=32)),
+            tmp_path / "l",
+            REPO,
+            episodes=1,
+            seeds=[3],
+            workers=2,
+            progress=False,
+        )
     assert rep.episodes_written == 1 and str(rep) == rep.summary()

@@ -23,9 +23,14 @@ def test_clean_dataset_has_no_problems(libero_root) -> None:
 
 
 def test_missing_camera_names_key_and_episodes(libero_root) -> None:
-    spec = {"cameras": [{"name": "image", "key": "observation.images.image", "shape": TINY},
-                        {"name": "top", "key": "observation.images.top", "shape": TINY}],
-            "state": [{"key": "observation.state", "dim": 8}], "action": [{"key": "action", "dim": 7}]}
+    spec = {
+        "cameras": [
+            {"name": "image", "key": "observation.images.image", "shape": TINY},
+            {"name": "top", "key": "observation.images.top", "shape": TINY},
+        ],
+        "state": [{"key": "observation.state", "dim": 8}],
+        "action": [{"key": "action", "dim": 7}],
+    }
     probs = validate(libero_root, "t", embodiment=CustomEmbodiment(CustomConfig(spec=spec)))
     assert kinds(probs) == {("missing_camera", "observation.images.top"): (0, 1)}
     assert "observation.images.top" in str(probs[0]) and "episodes 0, 1" in str(probs[0])
@@ -33,8 +38,11 @@ def test_missing_camera_names_key_and_episodes(libero_root) -> None:
 
 def test_wrong_shapes(libero_root, tmp_path) -> None:
     # declared vs stored: LIBERO's default 256x256 cameras against 16x16 frames, and a 9-D state slice
-    spec = {"cameras": [{"name": "image", "key": "observation.images.image", "shape": [3, 256, 256]}],
-            "state": [{"key": "observation.state", "dim": 9}], "action": [{"key": "action", "dim": 7}]}
+    spec = {
+        "cameras": [{"name": "image", "key": "observation.images.image", "shape": [3, 256, 256]}],
+        "state": [{"key": "observation.state", "dim": 9}],
+        "action": [{"key": "action", "dim": 7}],
+    }
     got = kinds(validate(libero_root, "t", embodiment=CustomEmbodiment(CustomConfig(spec=spec))))
     assert got[("shape", "observation.images.image")] == (0, 1)
     assert got[("shape", "observation.state")] == (0, 1)
@@ -48,9 +56,15 @@ def test_timestamp_drift(libero_root, tmp_path) -> None:
     root = faults.copy(libero_root, tmp_path / "ds")
 
     def drift(t: pa.Table) -> pa.Table:
-        ts = [x + (0.013 * fi if e == 1 else 0.0) for x, e, fi in
-              zip(t["timestamp"].to_pylist(), t["episode_index"].to_pylist(), t["frame_index"].to_pylist(),
-                  strict=True)]
+        ts = [
+            x + (0.013 * fi if e == 1 else 0.0)
+            for x, e, fi in zip(
+                t["timestamp"].to_pylist(),
+                t["episode_index"].to_pylist(),
+                t["frame_index"].to_pylist(),
+                strict=True,
+            )
+        ]
         return faults.set_column(t, "timestamp", ts)
 
     faults.rewrite_data(root, drift)
@@ -61,10 +75,15 @@ def test_timestamp_drift(libero_root, tmp_path) -> None:
 
 def test_nan_in_data_and_stats(libero_root, tmp_path) -> None:
     root = faults.copy(libero_root, tmp_path / "ds")
-    faults.edit_row_vectors(root, "observation.state", 1,
-                            lambda r, fi: [float("nan")] + r[1:] if fi == 4 else r)
-    faults.edit_json(root / "meta" / "stats.json", lambda d: d["observation.state"].__setitem__(
-        "mean", [float("nan")] + d["observation.state"]["mean"][1:]))
+    faults.edit_row_vectors(
+        root, "observation.state", 1, lambda r, fi: [float("nan")] + r[1:] if fi == 4 else r
+    )
+    faults.edit_json(
+        root / "meta" / "stats.json",
+        lambda d: d["observation.state"].__setitem__(
+            "mean", [float("nan")] + d["observation.state"]["mean"][1:]
+        ),
+    )
     got = kinds(validate(root, "t", embodiment=libero()))
     assert got[("nan", "observation.state")] == (1,)
     assert ("stats_nan", "observation.state") in got

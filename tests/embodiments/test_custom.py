@@ -75,22 +75,34 @@ def test_yaml_embodiment_roundtrip(tmp_path) -> None:
 
 
 def test_inline_spec_and_image_shape_override() -> None:
-    spec = {"cameras": [{"name": "top", "key": "observation.images.top", "shape": [3, 480, 640]}],
-            "state": [{"key": "observation.state", "dim": 6}], "action": [{"key": "action", "dim": 6}]}
+    spec = {
+        "cameras": [{"name": "top", "key": "observation.images.top", "shape": [3, 480, 640]}],
+        "state": [{"key": "observation.state", "dim": 6}],
+        "action": [{"key": "action", "dim": 6}],
+    }
     emb = build(spec, image_shapes={"top": [3, 96, 96]})
     assert emb.cameras()[0].shape == (3, 96, 96)
 
 
-@pytest.mark.parametrize(("spec", "match"), [
-    ({"state": [{"key": "s", "dim": 2, "nrom": "mean_std"}], "action": [{"key": "a", "dim": 1}]},
-     "state\\[0\\].nrom: unknown key.*Did you mean 'norm'"),
-    ({"state": [{"key": "s", "dim": 2}], "action": [{"key": "a", "dim": 1, "norm": "median"}]},
-     "action\\[0\\].norm"),
-    ({"state": [{"key": "s", "dim": 2}], "action": [{"key": "a", "dim": 2, "relative_to": "nope"}]},
-     "relative_to 'nope' is not a state key"),
-    ({"state": [{"key": "s", "dim": 2}]}, "must declare state and action"),
-    ({"state": [], "action": [], "robot": "x"}, "unknown top-level keys \\['robot'\\]"),
-])
+@pytest.mark.parametrize(
+    ("spec", "match"),
+    [
+        (
+            {"state": [{"key": "s", "dim": 2, "nrom": "mean_std"}], "action": [{"key": "a", "dim": 1}]},
+            "state\\[0\\].nrom: unknown key.*Did you mean 'norm'",
+        ),
+        (
+            {"state": [{"key": "s", "dim": 2}], "action": [{"key": "a", "dim": 1, "norm": "median"}]},
+            "action\\[0\\].norm",
+        ),
+        (
+            {"state": [{"key": "s", "dim": 2}], "action": [{"key": "a", "dim": 2, "relative_to": "nope"}]},
+            "relative_to 'nope' is not a state key",
+        ),
+        ({"state": [{"key": "s", "dim": 2}]}, "must declare state and action"),
+        ({"state": [], "action": [], "robot": "x"}, "unknown top-level keys \\['robot'\\]"),
+    ],
+)
 def test_spec_errors_name_the_field(spec, match) -> None:
     with pytest.raises((ConfigError, ValueError), match=match):
         build(spec)

@@ -39,8 +39,12 @@ def test_representation_6d_roundtrip(repr) -> None:
     if repr.startswith("quat"):  # q and -q are one rotation; we return the w >= 0 one
         w = back[:, 0] if repr == "quat_wxyz" else back[:, 3]
         assert (w >= 0).all()
-        torch.testing.assert_close(torch.minimum((back - x).abs().amax(-1), (back + x).abs().amax(-1)),
-                                   torch.zeros(500, dtype=torch.float64), atol=1e-9, rtol=0)
+        torch.testing.assert_close(
+            torch.minimum((back - x).abs().amax(-1), (back + x).abs().amax(-1)),
+            torch.zeros(500, dtype=torch.float64),
+            atol=1e-9,
+            rtol=0,
+        )
     else:
         torch.testing.assert_close(back, x, atol=1e-9, rtol=0)
 
@@ -55,15 +59,24 @@ def test_axis_angle_near_zero_and_pi() -> None:
     small = torch.tensor([[1e-10, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
     torch.testing.assert_close(from_6d(to_6d(small, "axis_angle"), "axis_angle"), small, atol=1e-9, rtol=0)
     near_pi = torch.tensor([[np.pi - 1e-4, 0.0, 0.0]], dtype=torch.float64)
-    torch.testing.assert_close(to_matrix(from_6d(to_6d(near_pi, "axis_angle"), "axis_angle"), "axis_angle"),
-                               to_matrix(near_pi, "axis_angle"), atol=1e-7, rtol=0)
+    torch.testing.assert_close(
+        to_matrix(from_6d(to_6d(near_pi, "axis_angle"), "axis_angle"), "axis_angle"),
+        to_matrix(near_pi, "axis_angle"),
+        atol=1e-7,
+        rtol=0,
+    )
 
 
 def _pose(n: int, repr: str, seed: int) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
-    return torch.cat([torch.randn(n, 3, generator=g, dtype=torch.float64),
-                      from_matrix(random_rotations(n, seed), repr),
-                      torch.randn(n, 2, generator=g, dtype=torch.float64)], -1)  # xyz, rotation, 2 extra dims
+    return torch.cat(
+        [
+            torch.randn(n, 3, generator=g, dtype=torch.float64),
+            from_matrix(random_rotations(n, seed), repr),
+            torch.randn(n, 2, generator=g, dtype=torch.float64),
+        ],
+        -1,
+    )  # xyz, rotation, 2 extra dims
 
 
 def _h(p: torch.Tensor, repr: str) -> torch.Tensor:
@@ -97,8 +110,14 @@ def test_se3_mode_is_the_pose_in_the_reference_frame() -> None:
     torch.testing.assert_close(same[:, :3], torch.zeros(20, 3, dtype=torch.float64), atol=1e-12, rtol=0)
 
 
-STATS = {"mean": [1.0, -2.0, 0.5], "std": [2.0, 0.5, 1.0], "min": [-1.0, -5.0, 0.0], "max": [3.0, 1.0, 1.0],
-         "q01": [-0.9, -4.0, 0.1], "q99": [2.9, 0.5, 0.9]}
+STATS = {
+    "mean": [1.0, -2.0, 0.5],
+    "std": [2.0, 0.5, 1.0],
+    "min": [-1.0, -5.0, 0.0],
+    "max": [3.0, 1.0, 1.0],
+    "q01": [-0.9, -4.0, 0.1],
+    "q99": [2.9, 0.5, 0.9],
+}
 
 
 @pytest.mark.parametrize("mode", ["mean_std", "min_max", "q01_q99", "fixed", "identity"])
@@ -129,12 +148,15 @@ def test_stepwise_stats_normalize_each_chunk_step() -> None:
         n(torch.zeros(3, 5, 2))
 
 
-@pytest.mark.parametrize(("stats", "match"), [
-    ({"mean": [0.0, float("nan")], "std": [1.0, 1.0]}, "NaN"),
-    ({"mean": [0.0, 0.0], "std": [1.0, 0.0]}, "zero variance in dims \\[1\\]"),
-    ({"mean": [0.0], "std": [1.0]}, "expected 2 values"),
-    ({"mean": [0.0, 0.0]}, "needs 'std'"),
-])
+@pytest.mark.parametrize(
+    ("stats", "match"),
+    [
+        ({"mean": [0.0, float("nan")], "std": [1.0, 1.0]}, "NaN"),
+        ({"mean": [0.0, 0.0], "std": [1.0, 0.0]}, "zero variance in dims \\[1\\]"),
+        ({"mean": [0.0], "std": [1.0]}, "expected 2 values"),
+        ({"mean": [0.0, 0.0]}, "needs 'std'"),
+    ],
+)
 def test_bad_stats_are_rejected(stats, match) -> None:
     with pytest.raises(StatsError, match=match):
         Normalizer("k", "mean_std", stats, 2)

@@ -19,8 +19,9 @@ from .conftest import HORIZON, SKIP, tiny
 
 NAMES = [n for n in EMBODIMENTS.names() if n not in SKIP]
 SO100_ARM = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll"]
-EEF = EefFromJoints(frame="gripper", urdf="so100", joint_names=SO100_ARM, joint_dims=[0, 1, 2, 3, 4],
-                    scale=math.pi / 180)  # LeRobot's SO-100 positions in degrees
+EEF = EefFromJoints(
+    frame="gripper", urdf="so100", joint_names=SO100_ARM, joint_dims=[0, 1, 2, 3, 4], scale=math.pi / 180
+)  # LeRobot's SO-100 positions in degrees
 VARIANTS = [(n, {}) for n in NAMES] + [
     ("aloha", {"relative_actions": True}),
     ("so100", {"eef_from_joints": EEF}),
@@ -130,7 +131,10 @@ def test_r1pro_schema_follows_galaxea_eef_torso() -> None:
     assert [c.name for c in emb.cameras()] == ["head_rgb", "left_wrist_rgb", "right_wrist_rgb"]
     assert [c.shape for c in emb.cameras()] == [(3, 360, 640), (3, 480, 640), (3, 480, 640)]
     assert [(k.key.split(".")[-1], k.dim, k.model_dim) for k in emb.action_keys()] == [
-        ("left_ee_pose", 7, 9), ("left_gripper", 1, 1), ("right_ee_pose", 7, 9), ("right_gripper", 1, 1),
+        ("left_ee_pose", 7, 9),
+        ("left_gripper", 1, 1),
+        ("right_ee_pose", 7, 9),
+        ("right_gripper", 1, 1),
         ("torso", 4, 4),
     ]
     assert emb.schema.action_dim == emb.schema.state_dim == 24 and emb.config.horizon == 32

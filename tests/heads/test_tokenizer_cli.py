@@ -49,7 +49,9 @@ def fitted(tiny_demo_dataset: Path, tmp_path_factory: pytest.TempPathFactory) ->
     return out, r.stdout
 
 
-def test_fit_writes_a_loadable_tokenizer_and_reports(fitted: tuple[Path, str], tiny_demo_dataset: Path) -> None:
+def test_fit_writes_a_loadable_tokenizer_and_reports(
+    fitted: tuple[Path, str], tiny_demo_dataset: Path
+) -> None:
     out, stdout = fitted
     assert FastTokenizer.exists(out) and (out / "report.json").is_file()
     report = json.loads((out / "report.json").read_text())

@@ -299,7 +299,9 @@ def test_engine_stage_scope_computes_the_same_chunk(imported: Path) -> None:
     np.testing.assert_array_equal(stage.predict(*args, noise=s["noise"].clone()), layer)
     torch._dynamo.reset()
     counters.clear()
-    traced = SmolVLAEngine(ours, dtype=torch.float32, compile=True, compile_scope="stage", compile_backend="aot_eager")
+    traced = SmolVLAEngine(
+        ours, dtype=torch.float32, compile=True, compile_scope="stage", compile_backend="aot_eager"
+    )
     np.testing.assert_allclose(traced.predict(*args, noise=s["noise"].clone()), layer, rtol=0, atol=TOL)
     # one graph per stage (vision tower, LLM prefix, velocity), traced whole: no per-layer graphs
     assert counters["stats"]["unique_graphs"] == 3, dict(counters["stats"])

@@ -118,8 +118,12 @@ def test_trained_policy_reaches_the_success_bar_and_reads_the_instruction(
     wins = sum(rec.success for rec, _ in in_process)
     env = make_sim(_sim_node(trained_policy))
     try:
-        actor = build_actor("other_instruction", trained_policy, env, _replan(trained_policy))  # eval's control
-        told_other = sum(run_episode(env, actor, seed=rec.seed, task=rec.task).success for rec, _ in in_process)
+        actor = build_actor(
+            "other_instruction", trained_policy, env, _replan(trained_policy)
+        )  # eval's control
+        told_other = sum(
+            run_episode(env, actor, seed=rec.seed, task=rec.task).success for rec, _ in in_process
+        )
     finally:
         env.close()
     assert wins >= MIN_SUCCESS * EPISODES, f"trained demo policy: {wins}/{EPISODES} episodes"
@@ -150,8 +154,16 @@ def test_plug_vla_eval_full_episodes_through_the_server(
     replan = _replan(trained_policy)
     before = _served(trained_server)
     r = run_cli(
-        "eval", str(demo_policy_dir), "sim=mujoco", f"episodes={EPISODES}", f"seed={SEED0}", "video=0",
-        f"out={tmp_path}", "--server", trained_server.url, timeout=900,
+        "eval",
+        str(demo_policy_dir),
+        "sim=mujoco",
+        f"episodes={EPISODES}",
+        f"seed={SEED0}",
+        "video=0",
+        f"out={tmp_path}",
+        "--server",
+        trained_server.url,
+        timeout=900,
     )  # fmt: skip  (no replan_every=: eval defaults to the interval the recipe saved with the policy)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     assert f"replanning every {replan} of the" in r.stdout and "eval.replan_every" in r.stdout

@@ -95,7 +95,10 @@ def test_waypoint_expert_commands_the_named_cube() -> None:
             if first:
                 smooth = PickExpert(waypoints=False)
                 smooth.reset(env)
-                assert np.linalg.norm(smooth.act(env)[:2] - env.eef_pos()[:2]) <= smooth.style.travel_speed + 1e-6
+                assert (
+                    np.linalg.norm(smooth.act(env)[:2] - env.eef_pos()[:2])
+                    <= smooth.style.travel_speed + 1e-6
+                )
                 first = False
             env.step(a)
         assert closed, f"seed {seed}: the expert never closed the gripper"

@@ -308,7 +308,8 @@ class MujocoPickEnv(SimEnv):
         r = self._renderers.get(which)
         if r is None:
             model, side = (
-                (self.model, self.config.image_size) if which == "policy"
+                (self.model, self.config.image_size)
+                if which == "policy"
                 else (self._video_model, self.config.render_size)
             )
             r = self._renderers[which] = mujoco.Renderer(model, side, side)
@@ -340,7 +341,11 @@ class MujocoPickEnv(SimEnv):
         return {
             "observation.images.front": dict(img),
             "observation.images.wrist": dict(img),
-            "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
+            "observation.state": {
+                "dtype": "float32",
+                "shape": (len(STATE_NAMES),),
+                "names": list(STATE_NAMES),
+            },
             "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
         }
 

@@ -39,7 +39,9 @@ class ExpertStyle:
             descend_speed=float(rng.uniform(0.009, 0.013)),
             lift_speed=float(rng.uniform(0.012, 0.018)),
             pregrasp_height=float(rng.uniform(0.08, 0.13)),
-            grasp_offset=np.array([rng.uniform(-0.006, 0.006), rng.uniform(-0.004, 0.004), rng.uniform(-0.002, 0.005)]),
+            grasp_offset=np.array(
+                [rng.uniform(-0.006, 0.006), rng.uniform(-0.004, 0.004), rng.uniform(-0.002, 0.005)]
+            ),
             close_steps=int(rng.integers(3, 6)),
             lift_height=float(rng.uniform(0.15, 0.20)),
             settle_tol=float(rng.uniform(0.006, 0.010)),
@@ -108,12 +110,16 @@ class PickExpert:
             goal = cube + st.grasp_offset
             goal[2] = cube[2] + st.pregrasp_height
             left = self._approach(goal, st.travel_speed)
-            if left == 0.0 and np.linalg.norm(eef - goal) < (TRAVEL_DONE if self.waypoints else 2.0 * st.settle_tol):
+            if left == 0.0 and np.linalg.norm(eef - goal) < (
+                TRAVEL_DONE if self.waypoints else 2.0 * st.settle_tol
+            ):
                 self.phase = "descend"
         elif self.phase == "descend":
             goal = cube + st.grasp_offset
             left = self._approach(goal, st.descend_speed)
-            if left == 0.0 and np.linalg.norm(eef - goal) < (DESCEND_DONE if self.waypoints else st.settle_tol):
+            if left == 0.0 and np.linalg.norm(eef - goal) < (
+                DESCEND_DONE if self.waypoints else st.settle_tol
+            ):
                 self.phase, self._wait = "close", 0
         elif self.phase == "close":
             grip = -1.0
