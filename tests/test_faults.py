@@ -280,3 +280,31 @@ def test_torch_load_only_with_weights_only() -> None:
             calls.append((f.relative_to(REPO), m.group(1)))
     assert calls, "expected the checkpoint loader's torch.load"
     assert [c for c in calls if "weights_only=True" not in c[1]] == []
+
+
+def test_resume_with_weight_ema_matches_the_uninterrupted_run(
+    tiny_demo_dataset: Path, tmp_path: Path
+) -> None:
+    """With ``trainer.ema_decay`` a checkpoint holds the average (what the policy ships) and the live
+    weights beside it; resuming from step 8 must carry both on: the same steps, the same average."""
+    ema = ["++trainer.ema_decay=0.5", "++trainer.ema_start_step=1"]
+    ref = tmp_path / "ref"
+    r = train(tiny_demo_dataset, ref, *ema)
+    assert r.returncode == 0, r.stderr[-4000:]
+    run = tmp_path / "run"
+    shutil.copytree(ref, run)
+    ckpts = run / "checkpoints"
+    for later in ("step0000012", "step0000014"):
+        shutil.rmtree(ckpts / later)
+    shutil.rmtree(run / "policy")
+    (ckpts / LATEST).write_text("step0000008\n")
+    r = train(tiny_demo_dataset, run, *ema, "run.resume=auto")
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert f"resume: from {ckpts / 'step0000008'}" in r.stderr
+    assert steps(run) == steps(ref)
+    assert_same_weights(ckpts / "step0000014", ref / "checkpoints" / "step0000014")
+    assert_same_weights(run / "policy", ref / "policy")
+    # and the average is not the live weights (else this test could not tell them apart)
+    live = load_checkpoint(ref / "checkpoints" / "step0000014")["current_model_state"]
+    avg = weights(ref / "policy")
+    assert any(not torch.equal(live[k].cpu(), avg[k]) for k in avg if k in live)
