@@ -282,9 +282,11 @@ class SmolVLAEngine:
     mode (e.g. ``max-autotune-no-cudagraphs``: Triton GEMM templates tried beside cuBLAS, with the
     pointwise work after a matmul fused into it; the chunk's own CUDA graph replaces inductor's).
     ``expert_attention`` restricts the expert layers' SDPA to the named backends (``SDPA_BACKENDS``;
-    a constant of the layer functions, so each choice is its own compiled graph). ``predict`` takes host numpy
-    images (H, W, 3) or (3, H, W) uint8, the raw state and the instruction, and returns host
-    numpy actions (H, raw action dim); ``capture()`` records it as one CUDA graph.
+    a constant of the layer functions, so each choice is its own compiled graph).
+
+    ``predict`` takes host numpy images (H, W, 3) or (3, H, W) uint8, the raw state and the
+    instruction, and returns host numpy actions (H, raw action dim); ``capture()`` records it as
+    one CUDA graph.
     """
 
     def __init__(
