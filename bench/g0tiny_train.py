@@ -388,10 +388,7 @@ def steps_ours(
     resident = {k: v.to(dev) for k, v in host[0].items()}
     hc = engine.head.config
 
-    def loss_fn(d: dict[str, torch.Tensor]) -> torch.Tensor:
-        return engine.loss(d["images"], d["cmask"], d["ids"], d["tmask"], d["state"], d["actions"], d["is_pad"],
-                           full=mode == "full", noise=d["noise"], time=d["time"])  # fmt: skip
-
+    loss_fn = engine_loss(engine, mode)
     step = GraphedTrainStep(
         loss_fn, trained, opt, clip_norm=lcfg.optimizer_grad_clip_norm, enabled=graph and cuda
     )
@@ -431,6 +428,16 @@ def steps_ours(
             "data_wait_fraction": max(0.0, (p_fed - p_res) / p_fed)}  # fmt: skip
 
 
+def engine_loss(engine: Any, mode: str) -> Any:
+    """The engine's flow-matching loss of one device batch (noise and time drawn into it)."""
+
+    def loss_fn(d: dict[str, torch.Tensor]) -> torch.Tensor:
+        return engine.loss(d["images"], d["cmask"], d["ids"], d["tmask"], d["state"], d["actions"], d["is_pad"],
+                           full=mode == "full", noise=d["noise"], time=d["time"])  # fmt: skip
+
+    return loss_fn
+
+
 def graph_vs_eager(
     engine: Any, ours: Any, lcfg: Any, mode: str, b: int, img: int, dev: torch.device, n: int = 4
 ) -> dict[str, Any]:
@@ -454,14 +461,15 @@ def graph_vs_eager(
         d["time"] = u * (1.0 - hc.time_min) + hc.time_min
         data.append(d)
 
-    def loss_fn(d: dict[str, torch.Tensor]) -> torch.Tensor:
-        return engine.loss(d["images"], d["cmask"], d["ids"], d["tmask"], d["state"], d["actions"], d["is_pad"],
-                           full=mode == "full", noise=d["noise"], time=d["time"])  # fmt: skip
+    loss_fn = engine_loss(engine, mode)
 
-    def run(graph: bool) -> tuple[list[float], list[torch.Tensor]]:
+    def restore() -> None:
         with torch.no_grad():
             for p, v in zip(trained, saved, strict=True):
                 p.copy_(v)
+
+    def run(graph: bool) -> tuple[list[float], list[torch.Tensor]]:
+        restore()
         opt = adamw(trained, lcfg, fused=cuda, capturable=graph and cuda)
         step = GraphedTrainStep(loss_fn, trained, opt, clip_norm=lcfg.optimizer_grad_clip_norm,
                                 enabled=graph and cuda)  # fmt: skip
@@ -473,9 +481,7 @@ def graph_vs_eager(
         le, pe = run(False)
         lg, pg = run(True)
     finally:
-        with torch.no_grad():
-            for p, v in zip(trained, saved, strict=True):
-                p.copy_(v)
+        restore()
     moved = sum(float((a.float() - s.float()).norm() ** 2) for a, s in zip(pe, saved, strict=True)) ** 0.5
     diff = sum(float((a.float() - c.float()).norm() ** 2) for a, c in zip(pe, pg, strict=True)) ** 0.5
     return {

@@ -371,11 +371,17 @@ def static_prefix(
     return undo
 
 
+def _lm_mode() -> dict[str, str]:
+    """``--lm-compile-mode`` as torch.compile's ``mode`` (inductor only)."""
+    return {"mode": COMPILE["lm_mode"]} if COMPILE["backend"] == "inductor" else {}
+
+
 def compile_vision(bb: Qwen3VLBackbone) -> Callable[[], None]:
     """torch.compile the static-path vision tower as one graph (its blocks unrolled: the elementwise
     work between the matmuls fused); a later ``static_prefix(graphs=True)`` captures the result."""
-    kw = {"mode": COMPILE["lm_mode"]} if COMPILE["backend"] == "inductor" else {}
-    bb.vision_static = torch.compile(bb.vision_static, backend=COMPILE["backend"], dynamic=False, **kw)  # type: ignore[method-assign]
+    bb.vision_static = torch.compile(
+        bb.vision_static, backend=COMPILE["backend"], dynamic=False, **_lm_mode()
+    )  # type: ignore[method-assign]
     return lambda: bb.__dict__.pop("vision_static", None)
 
 
@@ -388,9 +394,8 @@ def compile_lm(bb: Qwen3VLBackbone, head: nn.Module) -> Callable[[], None]:
     saved = {k: c._attn_implementation for k, c in cfgs.items()}
     for c in cfgs.values():
         c._attn_implementation = bb.config.attn_implementation
-    kw = {"mode": COMPILE["lm_mode"]} if COMPILE["backend"] == "inductor" else {}
     for layer in lm.layers:
-        layer.compile(backend=COMPILE["backend"], dynamic=False, **kw)
+        layer.compile(backend=COMPILE["backend"], dynamic=False, **_lm_mode())
 
     def undo() -> None:
         for layer in lm.layers:
