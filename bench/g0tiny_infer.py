@@ -51,7 +51,8 @@ def main() -> int:
         "(each layer function compiled), compile_graph (both), stage (each stage compiled as one graph: "
         "compile_scope='stage'; eager on the CPU), stage_graph (stage + CUDA graph); compile_at, stage_at "
         "and their _graph forms: the same with inductor's max-autotune-no-cudagraphs mode; stage_math, "
-        "stage_eff (+ _graph): stage with the expert's attention on SDPA's math / memory-efficient kernel",
+        "stage_eff (+ _graph): stage with the expert's attention on SDPA's math / memory-efficient kernel; "
+        "stage_tri, compile_tri (+ _graph): the expert layers through the Triton kernels (plug_vla.accel.kernels)",
     )
     ap.add_argument(
         "--profile",
@@ -70,7 +71,9 @@ def main() -> int:
     low = torch.bfloat16 if dev.type == "cuda" else torch.float32
     lowname = "bf16" if low == torch.bfloat16 else "fp32"
     if dev.type != "cuda":
-        variants = [v for v in variants if v in ("policy", "eager", "stage", "stage_at", "stage_math")]
+        variants = [
+            v for v in variants if v in ("policy", "eager", "stage", "stage_at", "stage_math", "stage_tri")
+        ]
     torch.backends.cuda.matmul.allow_tf32 = False
     torch.backends.cudnn.allow_tf32 = False
     res: dict[str, Any] = {"meta": C.versions(), "config": {}, "parity": {}, "runs": []}
@@ -185,7 +188,18 @@ def main() -> int:
             e = SmolVLAEngine(ours, dtype=low, **ENGINE_KINDS[kind](dev.type == "cuda"))
             call(e)(0)
             engines[kind] = (e, time.perf_counter() - t)
-            log(f"engine {kind}: built and compiled in {engines[kind][1]:.1f} s")
+            # each kind's own chunk against the float32 reference before it is timed
+            chk = [
+                C.rel(
+                    e.predict(C.engine_images(e, xs[i]), xs[i]["state"], xs[i]["task"], noise=noises[i]),
+                    ref[i],
+                )
+                for i in range(2)
+            ]
+            res["parity"].setdefault("kinds_vs_lerobot_fp32", {})[kind] = chk
+            log(
+                f"engine {kind}: built and compiled in {engines[kind][1]:.1f} s; vs lerobot fp32 {max(chk):.2e}"
+            )
         return engines[kind]
 
     def graphed(engine: Any, name: str, **extra: Any) -> None:
@@ -308,6 +322,11 @@ ENGINE_KINDS: dict[str, Callable[[bool], dict[str, Any]]] = {
     # the denoising loop's attention off cuDNN (9.4 us + a memset per call at 32 query rows)
     "stage_math": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_attention": ("math",)},
     "stage_eff": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_attention": ("efficient",)},
+    # the expert layers through plug_vla.accel.kernels (Triton: one attention kernel per layer,
+    # skinny GEMMs with SwiGLU fused); on the CPU their PyTorch reference (TRITON_INTERPRET=1: the
+    # Triton code itself, interpreted)
+    "stage_tri": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton"},
+    "compile_tri": lambda gpu: {"compile": True, "expert_kernels": "triton"},
 }
 
 

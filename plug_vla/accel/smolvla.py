@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
+from plug_vla.accel import kernels as K
 from plug_vla.backbones.hf_vlm import resize_images
 from plug_vla.contracts import ContractError
 from plug_vla.heads.flow import time_code
@@ -151,8 +152,17 @@ def expert_joint(
     ow: Tensor, n2w: Tensor, guw: Tensor, dw: Tensor, *, heads: int, kvh: int, hd: int, eps: float,
     attn: tuple[str, ...] = (),
 ) -> Tensor:  # fmt: skip
-    """Expert layer attending to [the backbone layer's own K/V (expanded), the action tokens' K/V]."""
+    """Expert layer attending to [the backbone layer's own K/V (expanded), the action tokens' K/V].
+    ``attn == ("triton",)``: through plug_vla.accel.kernels (prefix K/V unexpanded, ``mask`` the
+    prefix's (B, P) additive mask, the action tokens' causal mask applied in the kernel)."""
     b, n, _ = x.shape
+    if attn == ("triton",):
+        qkv = K.skinny_linear(rms(x, n1w, eps), qkvw)
+        q, k, v = (t.unflatten(-1, (-1, hd)) for t in qkv.split([heads * hd, kvh * hd, kvh * hd], -1))
+        o = K.expert_attention(
+            q, kp, vp, mask, cos[:, 0].expand(b, -1, -1), sin[:, 0].expand(b, -1, -1), k, v
+        )
+        return _expert_mlp(x + K.skinny_linear(o, ow), n2w, guw, dw, eps)
     q, k, v = F.linear(rms(x, n1w, eps), qkvw).split([heads * hd, kvh * hd, kvh * hd], -1)
     q = apply_rope(q.reshape(b, n, heads, hd).transpose(1, 2), cos, sin)
     k = k.reshape(b, n, kvh, hd).transpose(1, 2)
@@ -171,13 +181,23 @@ def expert_cross(
     ow: Tensor, n2w: Tensor, guw: Tensor, dw: Tensor, *, heads: int, hd: int, eps: float,
     attn: tuple[str, ...] = (),
 ) -> Tensor:  # fmt: skip
-    """Expert layer cross-attending to its projected (and expanded) prefix K/V."""
+    """Expert layer cross-attending to its projected (and expanded) prefix K/V (``("triton",)``:
+    unexpanded, through plug_vla.accel.kernels, as in ``expert_joint``)."""
     b, n, _ = x.shape
+    if attn == ("triton",):
+        q = K.skinny_linear(rms(x, n1w, eps), qw).unflatten(-1, (heads, hd))
+        o = K.expert_attention(q, kc, vc, mask, cos[:, 0].expand(b, -1, -1), sin[:, 0].expand(b, -1, -1))
+        return _expert_mlp(x + K.skinny_linear(o, ow), n2w, guw, dw, eps)
     q = apply_rope(F.linear(rms(x, n1w, eps), qw).view(b, n, heads, hd).transpose(1, 2), cos, sin)
     o = attend(q, kc, vc, mask, attn)
     x = x + F.linear(o.transpose(1, 2).reshape(b, n, heads * hd), ow)
     gate, up = F.linear(rms(x, n2w, eps), guw).chunk(2, -1)
     return x + F.linear(F.silu(gate) * up, dw)
+
+
+def _expert_mlp(x: Tensor, n2w: Tensor, guw: Tensor, dw: Tensor, eps: float) -> Tensor:
+    """The expert's SwiGLU block through the skinny-GEMM kernels (gate and up fused in one)."""
+    return x + K.skinny_linear(K.skinny_linear(rms(x, n2w, eps), guw, gated=True), dw)
 
 
 def suffix_in(x: Tensor, c: Tensor, aw: Tensor, ab: Tensor, taw: Tensor, tow: Tensor, tob: Tensor) -> Tensor:
@@ -283,6 +303,9 @@ class SmolVLAEngine:
     pointwise work after a matmul fused into it; the chunk's own CUDA graph replaces inductor's).
     ``expert_attention`` restricts the expert layers' SDPA to the named backends (``SDPA_BACKENDS``;
     a constant of the layer functions, so each choice is its own compiled graph).
+    ``expert_kernels="triton"`` runs the expert layers through plug_vla.accel.kernels instead (one
+    attention kernel per layer with RoPE and masks inside, skinny GEMMs with SwiGLU fused): fewer,
+    fuller kernels in the denoising loop; inference only (the kernels have no backward).
 
     ``predict`` takes host numpy images (H, W, 3) or (3, H, W) uint8, the raw state and the
     instruction, and returns host numpy actions (H, raw action dim); ``capture()`` records it as
@@ -299,6 +322,7 @@ class SmolVLAEngine:
         compile_backend: str = "inductor",
         compile_mode: str | None = None,
         expert_attention: Iterable[str] = (),
+        expert_kernels: str = "torch",
         text_len: int | None = None,
     ) -> None:
         from plug_vla.backbones.smolvlm import SmolVLMBackbone
@@ -351,6 +375,11 @@ class SmolVLAEngine:
                 f"expert_attention: unknown SDPA backends {sorted(set(self.expert_attention) - set(SDPA_BACKENDS))}; "
                 f"known: {', '.join(SDPA_BACKENDS)}"
             )
+        if expert_kernels not in ("torch", "triton"):
+            raise ValueError(f"expert_kernels must be 'torch' or 'triton', got {expert_kernels!r}")
+        if expert_kernels == "triton" and self.expert_attention:
+            raise ValueError("expert_kernels='triton' brings its own attention: leave expert_attention empty")
+        self.kernels = expert_kernels == "triton"
         self._functions(compile)
         self._pack_cache: dict[tuple[Any, ...], tuple[Any, Tensor]] = {}
         self.refresh()
@@ -389,7 +418,12 @@ class SmolVLAEngine:
         stage = self.scope == "stage"
         stage_parts, parts = (parts, set()) if stage else (set(), parts)
         kw = {"heads": self.heads, "kvh": self.kvh, "hd": self.hd, "eps": self.eps}
-        ekw = {"heads": self.e_heads, "hd": self.e_hd, "eps": self.e_eps, "attn": self.expert_attention}
+        ekw = {
+            "heads": self.e_heads,
+            "hd": self.e_hd,
+            "eps": self.e_eps,
+            "attn": ("triton",) if self.kernels else self.expert_attention,
+        }
         self.f_vis = bind("vision", vision_layer, heads=self.v_heads, eps=self.v_eps)
         self.f_llm = bind("llm", llm_layer, **kw)
         self.f_llm_kv = bind("llm", llm_kv, kvh=self.kvh, hd=self.hd, eps=self.eps)
@@ -617,7 +651,7 @@ class SmolVLAEngine:
         self, kv: list[tuple[Tensor, Tensor]], valid: Tensor, next_pos: Tensor, p: Mapping[str, Any]
     ) -> dict[str, Any]:
         """What every denoising step reads: per expert layer its prefix K/V, masks, RoPE tables."""
-        g = self.e_heads // self.e_kvh
+        g = 1 if self.kernels else self.e_heads // self.e_kvh  # the kernels read grouped heads in place
         layers = []
         for i, kind in enumerate(self.kinds):
             k, v = kv[self.source[i]]
@@ -631,16 +665,14 @@ class SmolVLAEngine:
                 layers.append((expand(kc.transpose(1, 2), g), expand(vc.transpose(1, 2), g)))
         b = valid.shape[0]
         cross = self._additive(valid)[:, None, None, :]
+        pos = next_pos[:, None] + torch.arange(self.horizon, device=valid.device)[None]
+        rope = rope_tables(pos, self.e_hd, self.e_base)
+        if self.kernels:  # one (B, P) additive mask; the kernel applies the causal one
+            return {"kv": layers, "cross": cross[:, 0, 0], "joint": cross[:, 0, 0], "rope": rope}
         joint = torch.cat(
             [cross.expand(b, 1, self.horizon, -1), self.causal_add.expand(b, 1, -1, -1)], -1
         ).contiguous()
-        pos = next_pos[:, None] + torch.arange(self.horizon, device=valid.device)[None]
-        return {
-            "kv": layers,
-            "cross": cross,
-            "joint": joint,
-            "rope": rope_tables(pos, self.e_hd, self.e_base),
-        }
+        return {"kv": layers, "cross": cross, "joint": joint, "rope": rope}
 
     def velocity(self, x: Tensor, c: Tensor, ctx: Mapping[str, Any], p: Mapping[str, Any]) -> Tensor:
         return self.s_exp(x, c, ctx["rope"], self.rel_rope, ctx["kv"], ctx["joint"], ctx["cross"],
@@ -793,6 +825,8 @@ class SmolVLAEngine:
     ) -> Tensor:  # fmt: skip
         """The flow-matching loss of one batch (device tensors, raw state/actions): lerobot's
         ``SmolVLAPolicy.forward`` for the same noise and time. ``full``: gradients into the VLM too."""
+        if self.kernels:
+            raise ContractError("SmolVLAEngine(expert_kernels='triton') is for inference: train with 'torch'")
         p = self.packs(cache_frozen=True)
         b = images.shape[0]
         st, aff = self.state_aff, self.action_aff

@@ -331,6 +331,35 @@ def test_engine_expert_attention_backend_is_a_compiled_constant(imported: Path) 
         SmolVLAEngine(ours, dtype=torch.float32, expert_attention=("tensorrt",))
 
 
+def test_engine_expert_kernels_compute_the_same_chunk(imported: Path) -> None:
+    """``expert_kernels="triton"`` (plug_vla.accel.kernels; on the CPU their PyTorch reference, the
+    Triton code itself in tests/accel/test_kernels.py): the same chunk here (6-step chunk, unexpanded
+    grouped K/V, the (B, P) mask), also traced whole by dynamo with the custom ops in the graph;
+    refused for training and beside ``expert_attention``."""
+    from plug_vla.accel.smolvla import SmolVLAEngine
+    from plug_vla.contracts import ContractError
+    from plug_vla.policy import VLAPolicy
+
+    ours = VLAPolicy.from_dir(imported)
+    s = sample(42)
+    ref_engine = SmolVLAEngine(ours, dtype=torch.float32)
+    cams = {c.name: s["images"][c.key][0].numpy() for c in ref_engine.cams}
+    args = (cams, s["state"][0].numpy(), "pick up the red cube")
+    ref = ref_engine.predict(*args, noise=s["noise"].clone())
+    fast = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton")
+    np.testing.assert_allclose(fast.predict(*args, noise=s["noise"].clone()), ref, rtol=0, atol=TOL)
+    torch._dynamo.reset()
+    traced = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton", compile=("expert",),
+                           compile_scope="stage", compile_backend="aot_eager")  # fmt: skip
+    np.testing.assert_allclose(traced.predict(*args, noise=s["noise"].clone()), ref, rtol=0, atol=TOL)
+    with pytest.raises(ContractError, match="inference"):
+        fast.loss(*[torch.zeros(1)] * 7)
+    with pytest.raises(ValueError, match="'cutlass'"):
+        SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="cutlass")
+    with pytest.raises(ValueError, match="expert_attention"):
+        SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton", expert_attention=("math",))
+
+
 def test_engine_training_step_is_capturable_and_packs_frozen_weights_once(imported: Path) -> None:
     """What ``GraphedTrainStep`` captures on the GPU: the engine's loss (noise and time given),
     backward and the gradient clip create no tensor from Python data and read nothing back. With the

@@ -1,0 +1,354 @@
+"""Triton kernels for the denoising step of a SmolVLA-class expert (issue #8).
+
+At batch 1 a denoising step is 16 expert layers over 32 action tokens: every product has 32 rows,
+so the step is bound by how many kernels it launches and how well each streams its weights, not by
+arithmetic (bench/NOTES.md, the kernel profile of session 6). Two kernels cut both:
+
+- ``expert_attention``: one kernel per layer for what took SDPA (cuDNN), a memset and the layout
+  kernels around it: RoPE of the queries (and of the action tokens' keys), grouped-query heads read
+  in place from the fused q|k|v projection, the prefix K/V read unexpanded, the prefix's additive
+  mask and the causal mask of the action tokens applied inside, output written as (B, N, H * D)
+  for the output projection.
+- ``skinny_linear``: ``x @ w.T`` for few rows, one program per block of output columns, each
+  streaming its slice of the weights once (cuBLAS launches too few blocks at 32 rows); ``gated``
+  also applies SwiGLU (``silu(x @ gate.T) * (x @ up.T)``) to a gate|up weight, so the gate and up
+  outputs are never written.
+
+Both are ``torch.library`` custom ops (opaque to inductor, recorded by CUDA graphs) with a plain
+PyTorch implementation on the CPU. ``TRITON_INTERPRET=1`` runs the Triton code on CPU tensors,
+which is how CI checks the kernels themselves (tests/accel/test_kernels.py).
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+try:
+    import triton
+    import triton.language as tl
+except ImportError:  # pragma: no cover - triton ships with CUDA builds of torch
+    triton = None  # type: ignore[assignment]
+
+INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
+MAX_ROWS = 128  # skinny_linear's kernel serves at most this many rows (more: F.linear)
+
+
+def available(device: torch.device | str) -> bool:
+    """Whether the Triton kernels can run on ``device`` (CUDA, or any device when interpreting)."""
+    return triton is not None and (torch.device(device).type == "cuda" or INTERPRET)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reference (what the kernels compute, in PyTorch): the CPU path and the tests' oracle
+# ---------------------------------------------------------------------------------------------
+
+
+def _rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """x (B, N, h, D); cos/sin (B, N, D / 2) float32: the engine's ``apply_rope``, heads second-last."""
+    d = x.shape[-1] // 2
+    xf = x.float()
+    c, s = cos[:, :, None], sin[:, :, None]
+    x1, x2 = xf[..., :d], xf[..., d:]
+    return torch.cat([x1 * c - x2 * s, x2 * c + x1 * s], -1).to(x.dtype)
+
+
+def attention_reference(
+    q: Tensor, k_pre: Tensor, v_pre: Tensor, mask: Tensor, cos: Tensor, sin: Tensor,
+    k_suf: Tensor | None = None, v_suf: Tensor | None = None,
+) -> Tensor:  # fmt: skip
+    """See ``expert_attention``."""
+    b, n, h, d = q.shape
+    q = _rope(q, cos, sin).transpose(1, 2)
+    kp = k_pre.repeat_interleave(h // k_pre.shape[1], 1)
+    vp = v_pre.repeat_interleave(h // v_pre.shape[1], 1)
+    add = mask.to(q.dtype)[:, None, None, :].expand(b, 1, n, -1)
+    if k_suf is not None and v_suf is not None:
+        g = h // k_suf.shape[2]
+        ks = _rope(k_suf, cos, sin).transpose(1, 2).repeat_interleave(g, 1)
+        vs = v_suf.transpose(1, 2).repeat_interleave(g, 1)
+        kp, vp = torch.cat([kp, ks], 2), torch.cat([vp, vs], 2)
+        causal = torch.ones(n, n, dtype=torch.bool, device=q.device).tril()
+        cadd = torch.zeros(n, n, dtype=q.dtype, device=q.device).masked_fill(
+            ~causal, torch.finfo(q.dtype).min
+        )
+        add = torch.cat([add, cadd.expand(b, 1, n, n)], -1)
+    o = F.scaled_dot_product_attention(q, kp, vp, attn_mask=add)
+    return o.transpose(1, 2).reshape(b, n, h * d)
+
+
+def linear_reference(x: Tensor, w: Tensor, gated: bool = False) -> Tensor:
+    """See ``skinny_linear``."""
+    y = F.linear(x, w)
+    if not gated:
+        return y
+    g, u = y.chunk(2, -1)
+    return F.silu(g) * u
+
+
+# ---------------------------------------------------------------------------------------------
+# Triton kernels
+# ---------------------------------------------------------------------------------------------
+
+if triton is not None:
+
+    @triton.jit
+    def _dot(a, b, PREC: tl.constexpr):
+        """tl.dot; PREC "upcast": in float32 (the interpreter multiplies bfloat16 wrongly)."""
+        if PREC == "upcast":
+            r = tl.dot(a.to(tl.float32), b.to(tl.float32), input_precision="ieee")
+        else:
+            r = tl.dot(a, b, input_precision=PREC)
+        return r
+
+    @triton.jit
+    def _attn_kernel(
+        Q, KP, VP, KS, VS, MASK, COS, SIN, OUT,
+        sqb, sqn, sqh, sqd, skpb, skph, skpn, skpd, svpb, svph, svpn, svpd, sksb, sksn, sksh, sksd,
+        svsb, svsn, svsh, svsd, smb, smp, scb, scn, scd, sob, son,
+        NQ, NP, scale,
+        H: tl.constexpr, GP: tl.constexpr, GS: tl.constexpr, D: tl.constexpr, BQ: tl.constexpr,
+        BK: tl.constexpr, JOINT: tl.constexpr, PREC: tl.constexpr,
+    ):  # fmt: skip
+        """One program per (batch, head): all NQ query rows against the prefix keys in blocks of BK
+        (additive mask), then, for joint layers, the action tokens' own keys (causal)."""
+        pid = tl.program_id(0)
+        b = pid // H
+        h = pid % H
+        rq = tl.arange(0, BQ)
+        rd = tl.arange(0, D)
+        half = D // 2
+        rot = (rd + half) % D  # RoPE's partner column
+        sign = tl.where(rd < half, -1.0, 1.0)
+        cs_off = b * scb + rq[:, None] * scn + (rd % half)[None, :] * scd
+        qm = rq[:, None] < NQ
+        cos = tl.load(COS + cs_off, mask=qm, other=0.0)
+        sin = tl.load(SIN + cs_off, mask=qm, other=0.0)
+        qo = Q + b * sqb + rq[:, None] * sqn + h * sqh
+        q = tl.load(qo + rd[None, :] * sqd, mask=qm, other=0.0).to(tl.float32)
+        qr = tl.load(qo + rot[None, :] * sqd, mask=qm, other=0.0).to(tl.float32)
+        q = (q * cos + sign * qr * sin).to(Q.dtype.element_ty)
+        m_i = tl.full((BQ,), -3.0e38, tl.float32)
+        l_i = tl.zeros((BQ,), tl.float32)
+        acc = tl.zeros((BQ, D), tl.float32)
+        hp = h // GP
+        for start in range(0, NP, BK):
+            rk = start + tl.arange(0, BK)
+            km = rk < NP
+            k = tl.load(
+                KP + b * skpb + hp * skph + rk[:, None] * skpn + rd[None, :] * skpd,
+                mask=km[:, None],
+                other=0.0,
+            )
+            v = tl.load(
+                VP + b * svpb + hp * svph + rk[:, None] * svpn + rd[None, :] * svpd,
+                mask=km[:, None],
+                other=0.0,
+            )
+            add = tl.load(MASK + b * smb + rk * smp, mask=km, other=-3.0e38).to(tl.float32)
+            s = _dot(q, tl.trans(k), PREC) * scale + add[None, :]
+            m_new = tl.maximum(m_i, tl.max(s, 1))
+            alpha = tl.exp(m_i - m_new)
+            p = tl.exp(s - m_new[:, None])
+            l_i = l_i * alpha + tl.sum(p, 1)
+            acc = acc * alpha[:, None] + _dot(p.to(v.dtype), v, PREC)
+            m_i = m_new
+        if JOINT:
+            hs = h // GS
+            ko = KS + b * sksb + rq[:, None] * sksn + hs * sksh
+            k = tl.load(ko + rd[None, :] * sksd, mask=qm, other=0.0).to(tl.float32)
+            kr = tl.load(ko + rot[None, :] * sksd, mask=qm, other=0.0).to(tl.float32)
+            k = (k * cos + sign * kr * sin).to(Q.dtype.element_ty)
+            v = tl.load(
+                VS + b * svsb + rq[:, None] * svsn + hs * svsh + rd[None, :] * svsd, mask=qm, other=0.0
+            )
+            s = _dot(q, tl.trans(k), PREC) * scale
+            ok = (rq[None, :] <= rq[:, None]) & (rq[None, :] < NQ)
+            s = tl.where(ok, s, -3.0e38)
+            m_new = tl.maximum(m_i, tl.max(s, 1))
+            alpha = tl.exp(m_i - m_new)
+            p = tl.exp(s - m_new[:, None])
+            l_i = l_i * alpha + tl.sum(p, 1)
+            acc = acc * alpha[:, None] + _dot(p.to(v.dtype), v, PREC)
+        out = acc / l_i[:, None]
+        tl.store(
+            OUT + b * sob + rq[:, None] * son + h * D + rd[None, :], out.to(OUT.dtype.element_ty), mask=qm
+        )
+
+    @triton.jit
+    def _mm_kernel(
+        X, W, Y, M, N, K, sxm, sxk, swn, swk, sym, UP,
+        BM: tl.constexpr, BN: tl.constexpr, BK: tl.constexpr, GATED: tl.constexpr, PREC: tl.constexpr,
+    ):  # fmt: skip
+        """Y[:, cols] = X @ W[cols].T for one block of BN columns (and BM rows); GATED: W's rows
+        ``UP + cols`` are the up projection and Y = silu(X @ W[cols].T) * (X @ W[UP + cols].T)."""
+        pn = tl.program_id(0)
+        pm = tl.program_id(1)
+        rm = pm * BM + tl.arange(0, BM)
+        rn = pn * BN + tl.arange(0, BN)
+        rk = tl.arange(0, BK)
+        mm = rm < M
+        nm = rn < N
+        acc = tl.zeros((BM, BN), tl.float32)
+        acc2 = tl.zeros((BM, BN), tl.float32)
+        for k0 in range(0, K, BK):
+            kk = k0 + rk
+            km = kk < K
+            x = tl.load(X + rm[:, None] * sxm + kk[None, :] * sxk, mask=mm[:, None] & km[None, :], other=0.0)
+            w = tl.load(W + rn[:, None] * swn + kk[None, :] * swk, mask=nm[:, None] & km[None, :], other=0.0)
+            acc += _dot(x, tl.trans(w), PREC)
+            if GATED:
+                u = tl.load(
+                    W + (UP + rn[:, None]) * swn + kk[None, :] * swk,
+                    mask=nm[:, None] & km[None, :],
+                    other=0.0,
+                )
+                acc2 += _dot(x, tl.trans(u), PREC)
+        if GATED:
+            g = acc.to(Y.dtype.element_ty).to(tl.float32)  # the reference rounds gate and up first
+            acc = g / (1.0 + tl.exp(-g)) * acc2.to(Y.dtype.element_ty).to(tl.float32)
+        tl.store(
+            Y + rm[:, None] * sym + rn[None, :], acc.to(Y.dtype.element_ty), mask=mm[:, None] & nm[None, :]
+        )
+
+    # (BN, BK, warps, stages) tried once per (rows, N, K, gated) on the device; the interpreter
+    # (CPU tests) takes the first
+    MM_CONFIGS = [
+        (16, 128, 4, 4), (32, 128, 4, 4), (32, 64, 4, 4), (64, 64, 4, 3), (16, 256, 4, 3), (32, 256, 8, 3),
+        (64, 128, 8, 3),
+    ]  # fmt: skip
+    _MM_TUNED: dict[tuple[int, ...], tuple[int, int, int, int]] = {}
+
+
+def _block_q(n: int) -> int:
+    return max(16, triton.next_power_of_2(n))
+
+
+def _attn_launch(
+    q: Tensor, k_pre: Tensor, v_pre: Tensor, mask: Tensor, cos: Tensor, sin: Tensor,
+    k_suf: Tensor | None, v_suf: Tensor | None,
+) -> Tensor:  # fmt: skip
+    b, n, h, d = q.shape
+    if cos.stride() != sin.stride():
+        raise ValueError("expert_attention: cos and sin must share their strides")
+    o = torch.empty(b, n, h * d, dtype=q.dtype, device=q.device)
+    joint = k_suf is not None and v_suf is not None
+    ks = k_suf if k_suf is not None and joint else q
+    vs = v_suf if v_suf is not None and joint else q
+    _attn_kernel[(b * h,)](
+        q, k_pre, v_pre, ks, vs, mask, cos, sin, o,
+        *q.stride(), *k_pre.stride(), *v_pre.stride(), *ks.stride(), *vs.stride(), *mask.stride(),
+        *cos.stride(), *o.stride()[:2], n, k_pre.shape[2], 1.0 / d**0.5,
+        H=h, GP=h // k_pre.shape[1], GS=h // ks.shape[2], D=d, BQ=_block_q(n), BK=64, JOINT=joint,
+        PREC=_precision(q), num_warps=4, num_stages=2,
+    )  # fmt: skip
+    return o
+
+
+def _precision(x: Tensor) -> str:
+    """float32 inputs multiply exactly (the engine's float32 mode is its parity reference); the
+    interpreter multiplies in float32."""
+    return "upcast" if INTERPRET else "ieee" if x.dtype == torch.float32 else "tf32"
+
+
+def _mm_run(x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool, cfg: tuple[int, int, int, int]) -> None:
+    m, k = x.shape
+    bn, bk, warps, stages = cfg
+    bm = max(16, min(64, triton.next_power_of_2(m)))
+    grid = (triton.cdiv(n, bn), triton.cdiv(m, bm))
+    _mm_kernel[grid](
+        x, w, y, m, n, k, *x.stride(), *w.stride(), y.stride(0), n if gated else 0,
+        BM=bm, BN=bn, BK=bk, GATED=gated, PREC=_precision(x), num_warps=warps, num_stages=stages,
+    )  # fmt: skip
+
+
+def _mm_config(x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool) -> tuple[int, int, int, int]:
+    """The fastest of ``MM_CONFIGS`` for this shape, timed on first use (outside graph capture)."""
+    key = (x.shape[0], n, x.shape[1], int(gated), x.dtype.itemsize)
+    if key in _MM_TUNED:
+        return _MM_TUNED[key]
+    if INTERPRET or x.device.type != "cuda":
+        return MM_CONFIGS[0]
+    if torch.cuda.is_current_stream_capturing():
+        raise RuntimeError(
+            "skinny_linear: shape first seen during CUDA graph capture; run once before capturing"
+        )
+    from triton.testing import do_bench
+
+    best, best_t = MM_CONFIGS[0], float("inf")
+    for cfg in MM_CONFIGS:
+        try:
+            t = do_bench(lambda c=cfg: _mm_run(x, w, y, n, gated, c), warmup=5, rep=20)
+        except Exception:  # noqa: BLE001 - a config the card cannot run (shared memory) is skipped
+            continue
+        if t < best_t:
+            best, best_t = cfg, t
+    _MM_TUNED[key] = best
+    return best
+
+
+def _mm_launch(x: Tensor, w: Tensor, gated: bool) -> Tensor:
+    lead, k = x.shape[:-1], x.shape[-1]
+    x2 = x.reshape(-1, k)
+    n = w.shape[0] // 2 if gated else w.shape[0]
+    y = torch.empty(x2.shape[0], n, dtype=x.dtype, device=x.device)
+    _mm_run(x2, w, y, n, gated, _mm_config(x2, w, y, n, gated))
+    return y.view(*lead, n)
+
+
+# ---------------------------------------------------------------------------------------------
+# The custom ops
+# ---------------------------------------------------------------------------------------------
+
+
+@torch.library.custom_op("plug_vla::expert_attention", mutates_args=())
+def _attention_op(
+    q: Tensor, k_pre: Tensor, v_pre: Tensor, mask: Tensor, cos: Tensor, sin: Tensor,
+    k_suf: Tensor | None, v_suf: Tensor | None,
+) -> Tensor:  # fmt: skip
+    if available(q.device):
+        return _attn_launch(q, k_pre, v_pre, mask, cos, sin, k_suf, v_suf)
+    return attention_reference(q, k_pre, v_pre, mask, cos, sin, k_suf, v_suf)
+
+
+@_attention_op.register_fake
+def _(q, k_pre, v_pre, mask, cos, sin, k_suf, v_suf):  # noqa: ANN001, ANN202
+    b, n, h, d = q.shape
+    return q.new_empty(b, n, h * d)
+
+
+@torch.library.custom_op("plug_vla::skinny_linear", mutates_args=())
+def _linear_op(x: Tensor, w: Tensor, gated: bool) -> Tensor:
+    rows = x.numel() // x.shape[-1]
+    if available(x.device) and rows <= MAX_ROWS:
+        return _mm_launch(x, w, gated)
+    return linear_reference(x, w, gated)
+
+
+@_linear_op.register_fake
+def _(x, w, gated):  # noqa: ANN001, ANN202
+    n = w.shape[0] // 2 if gated else w.shape[0]
+    return x.new_empty(*x.shape[:-1], n)
+
+
+def expert_attention(
+    q: Tensor, k_pre: Tensor, v_pre: Tensor, mask: Tensor, cos: Tensor, sin: Tensor,
+    k_suf: Tensor | None = None, v_suf: Tensor | None = None,
+) -> Tensor:  # fmt: skip
+    """Attention of an expert layer's N action-token queries, in one kernel.
+
+    ``q`` (B, N, H, D) before RoPE (a view into the fused projection is read in place); ``k_pre`` /
+    ``v_pre`` (B, Hp, P, D) the prefix keys (after their RoPE) and values, Hp dividing H; ``mask``
+    (B, P) additive over the prefix; ``cos`` / ``sin`` (B, N, D / 2) float32, applied to ``q`` and
+    to ``k_suf``. With ``k_suf`` / ``v_suf`` (B, N, Hs, D) (joint layers) the queries also attend
+    causally to the action tokens. Returns (B, N, H * D) in ``q``'s dtype."""
+    return _attention_op(q, k_pre, v_pre, mask, cos, sin, k_suf, v_suf)
+
+
+def skinny_linear(x: Tensor, w: Tensor, gated: bool = False) -> Tensor:
+    """``F.linear(x, w)`` without bias for few rows (<= ``MAX_ROWS``; more fall back to F.linear);
+    ``gated``: ``w`` is gate|up stacked and the result ``silu(x @ gate.T) * (x @ up.T)``."""
+    return _linear_op(x, w, gated)

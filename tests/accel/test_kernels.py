@@ -1,0 +1,117 @@
+"""plug_vla.accel.kernels: the Triton kernels themselves (run by Triton's interpreter on the CPU) against
+their PyTorch reference, over the shapes the engine gives them and the awkward ones (rows, keys and
+columns that fill no block, grouped heads, masked prefix keys, batch > 1); the custom ops' fake
+(meta) implementations; and the engine computing the same chunk through them."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from plug_vla.accel import kernels as K
+
+REPO = Path(__file__).resolve().parents[2]
+
+# run under TRITON_INTERPRET=1 (read when triton.jit decorates, so in a fresh interpreter)
+KERNEL_CHECKS = r"""
+import json, torch
+from plug_vla.accel import kernels as K
+assert K.INTERPRET and K.available("cpu")
+torch.manual_seed(0)
+out = []
+for dt in (torch.float32, torch.bfloat16):
+    for b, n, h, kvh, kvp, d, p in ((2, 6, 4, 2, 2, 16, 70), (1, 32, 6, 2, 3, 32, 104), (1, 32, 4, 4, 1, 16, 64)):
+        qkv = torch.randn(b, n, (h + 2 * kvh) * d, dtype=dt)
+        q, ks, vs = (t.unflatten(-1, (-1, d)) for t in qkv.split([h * d, kvh * d, kvh * d], -1))
+        kp = torch.randn(b, n + p, kvp, d, dtype=dt).transpose(1, 2)[:, :, :p]  # strided, like the engine's
+        vp = torch.randn(b, kvp, p, d, dtype=dt)
+        valid = torch.rand(b, p) > 0.3
+        valid[:, 0] = True
+        mask = torch.zeros(b, p, dtype=dt).masked_fill(~valid, torch.finfo(dt).min)
+        ang = torch.rand(b, n, d // 2) * 6
+        for joint in (True, False):
+            args = (q, kp, vp, mask, ang.cos(), ang.sin(), ks if joint else None, vs if joint else None)
+            got, ref = K._attn_launch(*args), K.attention_reference(*args)
+            err = ((got.float() - ref.float()).abs().max() / ref.float().abs().max()).item()
+            out.append({"op": "attention", "dtype": str(dt), "shape": [b, n, h, kvh, kvp, d, p], "joint": joint, "err": err})
+    for m, k, n in ((32, 48, 40), (6, 100, 64), (70, 64, 33)):
+        x = torch.randn(m, k, dtype=dt)
+        w = torch.randn(2 * n, k, dtype=dt)
+        for gated in (False, True):
+            got, ref = K._mm_launch(x, w, gated), K.linear_reference(x, w, gated)
+            err = ((got.float() - ref.float()).abs().max() / ref.float().abs().max()).item()
+            out.append({"op": "linear", "dtype": str(dt), "shape": [m, k, n], "gated": gated, "err": err})
+print("RESULT " + json.dumps(out))
+"""
+
+
+def interpreted(code: str, *args: str) -> str:
+    env = {**os.environ, "TRITON_INTERPRET": "1", "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-c", code, *args], env=env, capture_output=True, text=True,
+                          timeout=600, cwd=REPO)  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    return proc.stdout
+
+
+@pytest.mark.skipif(K.triton is None, reason="triton not installed")
+def test_triton_kernels_match_their_reference_when_interpreted() -> None:
+    line = next(x for x in interpreted(KERNEL_CHECKS).splitlines() if x.startswith("RESULT "))
+    rows = json.loads(line.removeprefix("RESULT "))
+    assert len(rows) == 2 * (3 * 2 + 3 * 2)
+    for r in rows:
+        # float32: to rounding; bfloat16: the kernels round once where the reference rounds per op
+        tol = 1e-5 if r["dtype"] == "torch.float32" else 2e-2
+        assert r["err"] < tol, r
+
+
+def test_custom_ops_have_consistent_fake_implementations() -> None:
+    """What torch.compile traces with: the fake (meta) outputs match the real ones (opcheck), on the
+    CPU path."""
+    q = torch.randn(2, 6, 4, 16)
+    kp, vp = torch.randn(2, 2, 20, 16), torch.randn(2, 2, 20, 16)
+    ks, vs = torch.randn(2, 6, 2, 16), torch.randn(2, 6, 2, 16)
+    mask = torch.zeros(2, 20)
+    cos, sin = torch.randn(2, 6, 8), torch.randn(2, 6, 8)
+    torch.library.opcheck(torch.ops.plug_vla.expert_attention, (q, kp, vp, mask, cos, sin, ks, vs))
+    torch.library.opcheck(torch.ops.plug_vla.expert_attention, (q, kp, vp, mask, cos, sin, None, None))
+    x, w = torch.randn(3, 5, 16), torch.randn(24, 16)
+    torch.library.opcheck(torch.ops.plug_vla.skinny_linear, (x, w, False))
+    torch.library.opcheck(torch.ops.plug_vla.skinny_linear, (x, w, True))
+    assert K.skinny_linear(x, w, True).shape == (3, 5, 12)
+    assert K.expert_attention(q, kp, vp, mask, cos, sin, ks, vs).shape == (2, 6, 64)
+
+
+ENGINE_CHECK = r"""
+import sys, tempfile
+from pathlib import Path
+import numpy as np, torch
+sys.path.insert(0, "bench")
+import g0tiny_common as C
+from plug_vla.accel.smolvla import SmolVLAEngine
+work = Path(tempfile.mkdtemp(dir=sys.argv[1]))
+cfg = C.tiny_cfg(work / "vlm")
+lcfg, lr = C.build_lerobot(cfg, 32)
+_, _, ours = C.save_and_import(lr, lcfg, cfg, work)
+x = C.host_inputs(1, 32)[0]
+noise = torch.randn(1, C.CHUNK, 32, generator=torch.Generator().manual_seed(0))
+ref = SmolVLAEngine(ours, dtype=torch.float32)
+fast = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton")
+a = ref.predict(C.engine_images(ref, x), x["state"], x["task"], noise=noise)
+b = fast.predict(C.engine_images(fast, x), x["state"], x["task"], noise=noise)
+print("RESULT", float(np.abs(a - b).max()), float(np.abs(a).max()))
+"""
+
+
+@pytest.mark.skipif(K.triton is None, reason="triton not installed")
+def test_engine_chunk_through_the_interpreted_kernels(tmp_path: Path) -> None:
+    """The bench's tiny G0Tiny (2 joint + 2 cross expert layers, 32-step chunk, 10 steps): the
+    engine with ``expert_kernels="triton"`` running the Triton code gives the default engine's chunk."""
+    line = next(x for x in interpreted(ENGINE_CHECK, str(tmp_path)).splitlines() if x.startswith("RESULT"))
+    diff, scale = map(float, line.split()[1:])
+    assert scale > 0.1 and diff < 1e-5 * scale, (diff, scale)
