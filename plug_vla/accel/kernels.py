@@ -80,13 +80,19 @@ def attention_reference(
     return o.transpose(1, 2).reshape(b, n, h * d)
 
 
-def linear_reference(x: Tensor, w: Tensor, gated: bool = False) -> Tensor:
+def linear_reference(
+    x: Tensor, w: Tensor, gated: bool = False, norm: Tensor | None = None, eps: float = 1e-6,
+    res: Tensor | None = None,
+) -> Tensor:  # fmt: skip
     """See ``skinny_linear``."""
+    if norm is not None:
+        h = x.float()
+        x = norm * (h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)).to(x.dtype)
     y = F.linear(x, w)
-    if not gated:
-        return y
-    g, u = y.chunk(2, -1)
-    return F.silu(g) * u
+    if gated:
+        g, u = y.chunk(2, -1)
+        y = F.silu(g) * u
+    return y if res is None else res + y
 
 
 # ---------------------------------------------------------------------------------------------
@@ -180,11 +186,14 @@ if triton is not None:
 
     @triton.jit
     def _mm_kernel(
-        X, W, Y, M, N, K, sxm, sxk, swn, swk, sym, UP,
-        BM: tl.constexpr, BN: tl.constexpr, BK: tl.constexpr, GATED: tl.constexpr, PREC: tl.constexpr,
+        X, W, Y, NW, R, M, N, K, sxm, sxk, swn, swk, sym, srm, UP, eps,
+        BM: tl.constexpr, BN: tl.constexpr, BK: tl.constexpr, GATED: tl.constexpr, NORM: tl.constexpr,
+        RES: tl.constexpr, PREC: tl.constexpr,
     ):  # fmt: skip
-        """Y[:, cols] = X @ W[cols].T for one block of BN columns (and BM rows); GATED: W's rows
-        ``UP + cols`` are the up projection and Y = silu(X @ W[cols].T) * (X @ W[UP + cols].T)."""
+        """Y[:, cols] = X @ W[cols].T for one block of BN columns (and BM rows). GATED: W's rows
+        ``UP + cols`` are the up projection and Y = silu(X @ W[cols].T) * (X @ W[UP + cols].T).
+        NORM: X is first RMS-normalized with weight NW (every program reads its rows once more
+        for their norms; the rows are few). RES: Y += R. Rounded where the reference rounds."""
         pn = tl.program_id(0)
         pm = tl.program_id(1)
         rm = pm * BM + tl.arange(0, BM)
@@ -192,12 +201,27 @@ if triton is not None:
         rk = tl.arange(0, BK)
         mm = rm < M
         nm = rn < N
+        dt = Y.dtype.element_ty
+        rstd = tl.zeros((BM,), tl.float32)
+        if NORM:
+            ss = tl.zeros((BM,), tl.float32)
+            for k0 in range(0, K, BK):
+                kk = k0 + rk
+                x = tl.load(
+                    X + rm[:, None] * sxm + kk[None, :] * sxk, mask=mm[:, None] & (kk < K)[None, :], other=0.0
+                )
+                x = x.to(tl.float32)
+                ss += tl.sum(x * x, 1)
+            rstd = 1.0 / tl.sqrt(ss / K + eps)
         acc = tl.zeros((BM, BN), tl.float32)
         acc2 = tl.zeros((BM, BN), tl.float32)
         for k0 in range(0, K, BK):
             kk = k0 + rk
             km = kk < K
             x = tl.load(X + rm[:, None] * sxm + kk[None, :] * sxk, mask=mm[:, None] & km[None, :], other=0.0)
+            if NORM:
+                nw = tl.load(NW + kk, mask=km, other=0.0).to(tl.float32)
+                x = ((x.to(tl.float32) * rstd[:, None]).to(dt).to(tl.float32) * nw[None, :]).to(dt)
             w = tl.load(W + rn[:, None] * swn + kk[None, :] * swk, mask=nm[:, None] & km[None, :], other=0.0)
             acc += _dot(x, tl.trans(w), PREC)
             if GATED:
@@ -208,11 +232,13 @@ if triton is not None:
                 )
                 acc2 += _dot(x, tl.trans(u), PREC)
         if GATED:
-            g = acc.to(Y.dtype.element_ty).to(tl.float32)  # the reference rounds gate and up first
-            acc = g / (1.0 + tl.exp(-g)) * acc2.to(Y.dtype.element_ty).to(tl.float32)
-        tl.store(
-            Y + rm[:, None] * sym + rn[None, :], acc.to(Y.dtype.element_ty), mask=mm[:, None] & nm[None, :]
-        )
+            g = acc.to(dt).to(tl.float32)  # the reference rounds gate and up first
+            acc = g / (1.0 + tl.exp(-g)) * acc2.to(dt).to(tl.float32)
+        om = mm[:, None] & nm[None, :]
+        if RES:
+            r = tl.load(R + rm[:, None] * srm + rn[None, :], mask=om, other=0.0).to(tl.float32)
+            acc = acc.to(dt).to(tl.float32) + r
+        tl.store(Y + rm[:, None] * sym + rn[None, :], acc.to(dt), mask=om)
 
     # (BN, BK, warps, stages) tried once per (rows, N, K, gated) on the device; the interpreter
     # (CPU tests) takes the first
@@ -254,20 +280,27 @@ def _precision(x: Tensor) -> str:
     return "upcast" if INTERPRET else "ieee" if x.dtype == torch.float32 else "tf32"
 
 
-def _mm_run(x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool, cfg: tuple[int, int, int, int]) -> None:
+def _mm_run(
+    x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool, norm: Tensor | None, eps: float,
+    res: Tensor | None, cfg: tuple[int, int, int, int],
+) -> None:  # fmt: skip
     m, k = x.shape
     bn, bk, warps, stages = cfg
     bm = max(16, min(64, triton.next_power_of_2(m)))
     grid = (triton.cdiv(n, bn), triton.cdiv(m, bm))
     _mm_kernel[grid](
-        x, w, y, m, n, k, *x.stride(), *w.stride(), y.stride(0), n if gated else 0,
-        BM=bm, BN=bn, BK=bk, GATED=gated, PREC=_precision(x), num_warps=warps, num_stages=stages,
+        x, w, y, norm if norm is not None else x, res if res is not None else y, m, n, k, *x.stride(),
+        *w.stride(), y.stride(0), res.stride(0) if res is not None else 0, n if gated else 0, eps,
+        BM=bm, BN=bn, BK=bk, GATED=gated, NORM=norm is not None, RES=res is not None, PREC=_precision(x),
+        num_warps=warps, num_stages=stages,
     )  # fmt: skip
 
 
-def _mm_config(x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool) -> tuple[int, int, int, int]:
+def _mm_config(
+    x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool, norm: Tensor | None
+) -> tuple[int, int, int, int]:
     """The fastest of ``MM_CONFIGS`` for this shape, timed on first use (outside graph capture)."""
-    key = (x.shape[0], n, x.shape[1], int(gated), x.dtype.itemsize)
+    key = (x.shape[0], n, x.shape[1], int(gated), int(norm is not None), x.dtype.itemsize)
     if key in _MM_TUNED:
         return _MM_TUNED[key]
     if INTERPRET or x.device.type != "cuda":
@@ -281,7 +314,7 @@ def _mm_config(x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool) -> tuple[in
     best, best_t = MM_CONFIGS[0], float("inf")
     for cfg in MM_CONFIGS:
         try:
-            t = do_bench(lambda c=cfg: _mm_run(x, w, y, n, gated, c), warmup=5, rep=20)
+            t = do_bench(lambda c=cfg: _mm_run(x, w, y, n, gated, norm, 1e-6, None, c), warmup=5, rep=20)
         except Exception:  # noqa: BLE001 - a config the card cannot run (shared memory) is skipped
             continue
         if t < best_t:
@@ -290,12 +323,19 @@ def _mm_config(x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool) -> tuple[in
     return best
 
 
-def _mm_launch(x: Tensor, w: Tensor, gated: bool) -> Tensor:
+def _mm_launch(
+    x: Tensor, w: Tensor, gated: bool, norm: Tensor | None, eps: float, res: Tensor | None
+) -> Tensor:
     lead, k = x.shape[:-1], x.shape[-1]
     x2 = x.reshape(-1, k)
     n = w.shape[0] // 2 if gated else w.shape[0]
+    r2 = None
+    if res is not None:
+        r2 = res.reshape(-1, n)
+        if r2.stride(1) != 1:
+            r2 = r2.contiguous()
     y = torch.empty(x2.shape[0], n, dtype=x.dtype, device=x.device)
-    _mm_run(x2, w, y, n, gated, _mm_config(x2, w, y, n, gated))
+    _mm_run(x2, w, y, n, gated, norm, eps, r2, _mm_config(x2, w, y, n, gated, norm))
     return y.view(*lead, n)
 
 
@@ -321,15 +361,17 @@ def _(q, k_pre, v_pre, mask, cos, sin, k_suf, v_suf):  # noqa: ANN001, ANN202
 
 
 @torch.library.custom_op("plug_vla::skinny_linear", mutates_args=())
-def _linear_op(x: Tensor, w: Tensor, gated: bool) -> Tensor:
+def _linear_op(
+    x: Tensor, w: Tensor, gated: bool, norm: Tensor | None, eps: float, res: Tensor | None
+) -> Tensor:
     rows = x.numel() // x.shape[-1]
     if available(x.device) and rows <= MAX_ROWS:
-        return _mm_launch(x, w, gated)
-    return linear_reference(x, w, gated)
+        return _mm_launch(x, w, gated, norm, eps, res)
+    return linear_reference(x, w, gated, norm, eps, res)
 
 
 @_linear_op.register_fake
-def _(x, w, gated):  # noqa: ANN001, ANN202
+def _(x, w, gated, norm, eps, res):  # noqa: ANN001, ANN202
     n = w.shape[0] // 2 if gated else w.shape[0]
     return x.new_empty(*x.shape[:-1], n)
 
@@ -348,7 +390,11 @@ def expert_attention(
     return _attention_op(q, k_pre, v_pre, mask, cos, sin, k_suf, v_suf)
 
 
-def skinny_linear(x: Tensor, w: Tensor, gated: bool = False) -> Tensor:
-    """``F.linear(x, w)`` without bias for few rows (<= ``MAX_ROWS``; more fall back to F.linear);
-    ``gated``: ``w`` is gate|up stacked and the result ``silu(x @ gate.T) * (x @ up.T)``."""
-    return _linear_op(x, w, gated)
+def skinny_linear(
+    x: Tensor, w: Tensor, gated: bool = False, norm: Tensor | None = None, eps: float = 1e-6,
+    res: Tensor | None = None,
+) -> Tensor:  # fmt: skip
+    """``F.linear(x, w)`` without bias for few rows (<= ``MAX_ROWS``; more fall back to PyTorch).
+    ``gated``: ``w`` is gate|up stacked and the result ``silu(x @ gate.T) * (x @ up.T)``; ``norm``: ``x``
+    RMS-normalized first with this weight and ``eps`` (the engine's ``rms``); ``res`` added to the result."""
+    return _linear_op(x, w, gated, norm, eps, res)

@@ -157,12 +157,12 @@ def expert_joint(
     prefix's (B, P) additive mask, the action tokens' causal mask applied in the kernel)."""
     b, n, _ = x.shape
     if attn == ("triton",):
-        qkv = K.skinny_linear(rms(x, n1w, eps), qkvw)
+        qkv = K.skinny_linear(x, qkvw, norm=n1w, eps=eps)
         q, k, v = (t.unflatten(-1, (-1, hd)) for t in qkv.split([heads * hd, kvh * hd, kvh * hd], -1))
         o = K.expert_attention(
             q, kp, vp, mask, cos[:, 0].expand(b, -1, -1), sin[:, 0].expand(b, -1, -1), k, v
         )
-        return _expert_mlp(x + K.skinny_linear(o, ow), n2w, guw, dw, eps)
+        return _expert_mlp(K.skinny_linear(o, ow, res=x), n2w, guw, dw, eps)
     q, k, v = F.linear(rms(x, n1w, eps), qkvw).split([heads * hd, kvh * hd, kvh * hd], -1)
     q = apply_rope(q.reshape(b, n, heads, hd).transpose(1, 2), cos, sin)
     k = k.reshape(b, n, kvh, hd).transpose(1, 2)
@@ -185,9 +185,9 @@ def expert_cross(
     unexpanded, through plug_vla.accel.kernels, as in ``expert_joint``)."""
     b, n, _ = x.shape
     if attn == ("triton",):
-        q = K.skinny_linear(rms(x, n1w, eps), qw).unflatten(-1, (heads, hd))
+        q = K.skinny_linear(x, qw, norm=n1w, eps=eps).unflatten(-1, (heads, hd))
         o = K.expert_attention(q, kc, vc, mask, cos[:, 0].expand(b, -1, -1), sin[:, 0].expand(b, -1, -1))
-        return _expert_mlp(x + K.skinny_linear(o, ow), n2w, guw, dw, eps)
+        return _expert_mlp(K.skinny_linear(o, ow, res=x), n2w, guw, dw, eps)
     q = apply_rope(F.linear(rms(x, n1w, eps), qw).view(b, n, heads, hd).transpose(1, 2), cos, sin)
     o = attend(q, kc, vc, mask, attn)
     x = x + F.linear(o.transpose(1, 2).reshape(b, n, heads * hd), ow)
@@ -196,8 +196,9 @@ def expert_cross(
 
 
 def _expert_mlp(x: Tensor, n2w: Tensor, guw: Tensor, dw: Tensor, eps: float) -> Tensor:
-    """The expert's SwiGLU block through the skinny-GEMM kernels (gate and up fused in one)."""
-    return x + K.skinny_linear(K.skinny_linear(rms(x, n2w, eps), guw, gated=True), dw)
+    """The expert's SwiGLU block through the skinny-GEMM kernels: the norm and SwiGLU inside the
+    gate|up product, the residual inside the down product."""
+    return K.skinny_linear(K.skinny_linear(x, guw, gated=True, norm=n2w, eps=eps), dw, res=x)
 
 
 def suffix_in(x: Tensor, c: Tensor, aw: Tensor, ab: Tensor, taw: Tensor, tow: Tensor, tob: Tensor) -> Tensor:

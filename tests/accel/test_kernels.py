@@ -43,10 +43,15 @@ for dt in (torch.float32, torch.bfloat16):
     for m, k, n in ((32, 48, 40), (6, 100, 64), (70, 64, 33)):
         x = torch.randn(m, k, dtype=dt)
         w = torch.randn(2 * n, k, dtype=dt)
+        nw = torch.rand(k, dtype=dt) + 0.5
         for gated in (False, True):
-            got, ref = K._mm_launch(x, w, gated), K.linear_reference(x, w, gated)
-            err = ((got.float() - ref.float()).abs().max() / ref.float().abs().max()).item()
-            out.append({"op": "linear", "dtype": str(dt), "shape": [m, k, n], "gated": gated, "err": err})
+            for norm in (None, nw):
+                res = torch.randn(m, 2 * n, dtype=dt) if not gated else None
+                got = K._mm_launch(x, w, gated, norm, 1e-6, res)
+                ref = K.linear_reference(x, w, gated, norm, 1e-6, res)
+                err = ((got.float() - ref.float()).abs().max() / ref.float().abs().max()).item()
+                out.append({"op": "linear", "dtype": str(dt), "shape": [m, k, n], "gated": gated,
+                            "norm": norm is not None, "err": err})
 print("RESULT " + json.dumps(out))
 """
 
@@ -63,10 +68,12 @@ def interpreted(code: str, *args: str) -> str:
 def test_triton_kernels_match_their_reference_when_interpreted() -> None:
     line = next(x for x in interpreted(KERNEL_CHECKS).splitlines() if x.startswith("RESULT "))
     rows = json.loads(line.removeprefix("RESULT "))
-    assert len(rows) == 2 * (3 * 2 + 3 * 2)
+    assert len(rows) == 2 * (3 * 2 + 3 * 4)
     for r in rows:
-        # float32: to rounding; bfloat16: the kernels round once where the reference rounds per op
-        tol = 1e-5 if r["dtype"] == "torch.float32" else 2e-2
+        # float32: to rounding. bfloat16: loose, since the interpreter truncates where the GPU rounds
+        # to nearest (about half of all float32 -> bfloat16 casts land one ulp low): it checks the
+        # dtype plumbing; the device bench's bf16 parity at full size checks the rounding
+        tol = 1e-5 if r["dtype"] == "torch.float32" else 5e-2
         assert r["err"] < tol, r
 
 
@@ -81,8 +88,9 @@ def test_custom_ops_have_consistent_fake_implementations() -> None:
     torch.library.opcheck(torch.ops.plug_vla.expert_attention, (q, kp, vp, mask, cos, sin, ks, vs))
     torch.library.opcheck(torch.ops.plug_vla.expert_attention, (q, kp, vp, mask, cos, sin, None, None))
     x, w = torch.randn(3, 5, 16), torch.randn(24, 16)
-    torch.library.opcheck(torch.ops.plug_vla.skinny_linear, (x, w, False))
-    torch.library.opcheck(torch.ops.plug_vla.skinny_linear, (x, w, True))
+    nw, res = torch.rand(16) + 0.5, torch.randn(3, 5, 24)
+    for args in ((False, None, 1e-6, None), (True, nw, 1e-6, None), (False, nw, 1e-5, res)):
+        torch.library.opcheck(torch.ops.plug_vla.skinny_linear, (x, w, *args))
     assert K.skinny_linear(x, w, True).shape == (3, 5, 12)
     assert K.expert_attention(q, kp, vp, mask, cos, sin, ks, vs).shape == (2, 6, 64)
 
