@@ -52,7 +52,8 @@ def main() -> int:
         "compile_scope='stage'; eager on the CPU), stage_graph (stage + CUDA graph); compile_at, stage_at "
         "and their _graph forms: the same with inductor's max-autotune-no-cudagraphs mode; stage_math, "
         "stage_eff (+ _graph): stage with the expert's attention on SDPA's math / memory-efficient kernel; "
-        "stage_tri, compile_tri (+ _graph): the expert layers through the Triton kernels (plug_vla.accel.kernels)",
+        "stage_tri, compile_tri (+ _graph): the expert layers through the Triton kernels (plug_vla.accel.kernels); "
+        "stage_tria (+ _graph): its attention kernel only",
     )
     ap.add_argument(
         "--profile",
@@ -72,7 +73,9 @@ def main() -> int:
     lowname = "bf16" if low == torch.bfloat16 else "fp32"
     if dev.type != "cuda":
         variants = [
-            v for v in variants if v in ("policy", "eager", "stage", "stage_at", "stage_math", "stage_tri")
+            v
+            for v in variants
+            if v in ("policy", "eager", "stage", "stage_at", "stage_math", "stage_tri", "stage_tria")
         ]
     torch.backends.cuda.matmul.allow_tf32 = False
     torch.backends.cudnn.allow_tf32 = False
@@ -327,6 +330,7 @@ ENGINE_KINDS: dict[str, Callable[[bool], dict[str, Any]]] = {
     # Triton code itself, interpreted)
     "stage_tri": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton"},
     "compile_tri": lambda gpu: {"compile": True, "expert_kernels": "triton"},
+    "stage_tria": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton-attn"},
 }
 
 

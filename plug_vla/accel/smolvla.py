@@ -153,16 +153,17 @@ def expert_joint(
     attn: tuple[str, ...] = (),
 ) -> Tensor:  # fmt: skip
     """Expert layer attending to [the backbone layer's own K/V (expanded), the action tokens' K/V].
-    ``attn == ("triton",)``: through plug_vla.accel.kernels (prefix K/V unexpanded, ``mask`` the
+    ``attn`` ``("triton",)``: through plug_vla.accel.kernels (``("triton-attn",)``: its attention only) (prefix K/V unexpanded, ``mask`` the
     prefix's (B, P) additive mask, the action tokens' causal mask applied in the kernel)."""
     b, n, _ = x.shape
-    if attn == ("triton",):
-        qkv = K.skinny_linear(x, qkvw, norm=n1w, eps=eps)
+    if attn in KERNEL_MODES:
+        mm = _products(attn)
+        qkv = mm(x, qkvw, norm=n1w, eps=eps)
         q, k, v = (t.unflatten(-1, (-1, hd)) for t in qkv.split([heads * hd, kvh * hd, kvh * hd], -1))
         o = K.expert_attention(
             q, kp, vp, mask, cos[:, 0].expand(b, -1, -1), sin[:, 0].expand(b, -1, -1), k, v
         )
-        return _expert_mlp(K.skinny_linear(o, ow, res=x), n2w, guw, dw, eps)
+        return _expert_mlp(mm(o, ow, res=x), n2w, guw, dw, eps, mm)
     q, k, v = F.linear(rms(x, n1w, eps), qkvw).split([heads * hd, kvh * hd, kvh * hd], -1)
     q = apply_rope(q.reshape(b, n, heads, hd).transpose(1, 2), cos, sin)
     k = k.reshape(b, n, kvh, hd).transpose(1, 2)
@@ -184,10 +185,11 @@ def expert_cross(
     """Expert layer cross-attending to its projected (and expanded) prefix K/V (``("triton",)``:
     unexpanded, through plug_vla.accel.kernels, as in ``expert_joint``)."""
     b, n, _ = x.shape
-    if attn == ("triton",):
-        q = K.skinny_linear(x, qw, norm=n1w, eps=eps).unflatten(-1, (heads, hd))
+    if attn in KERNEL_MODES:
+        mm = _products(attn)
+        q = mm(x, qw, norm=n1w, eps=eps).unflatten(-1, (heads, hd))
         o = K.expert_attention(q, kc, vc, mask, cos[:, 0].expand(b, -1, -1), sin[:, 0].expand(b, -1, -1))
-        return _expert_mlp(K.skinny_linear(o, ow, res=x), n2w, guw, dw, eps)
+        return _expert_mlp(mm(o, ow, res=x), n2w, guw, dw, eps, mm)
     q = apply_rope(F.linear(rms(x, n1w, eps), qw).view(b, n, heads, hd).transpose(1, 2), cos, sin)
     o = attend(q, kc, vc, mask, attn)
     x = x + F.linear(o.transpose(1, 2).reshape(b, n, heads * hd), ow)
@@ -195,10 +197,21 @@ def expert_cross(
     return x + F.linear(F.silu(gate) * up, dw)
 
 
-def _expert_mlp(x: Tensor, n2w: Tensor, guw: Tensor, dw: Tensor, eps: float) -> Tensor:
-    """The expert's SwiGLU block through the skinny-GEMM kernels: the norm and SwiGLU inside the
-    gate|up product, the residual inside the down product."""
-    return K.skinny_linear(K.skinny_linear(x, guw, gated=True, norm=n2w, eps=eps), dw, res=x)
+KERNEL_MODES = (("triton",), ("triton-attn",))  # expert ``attn`` values served by accel.kernels
+
+
+def _products(attn: tuple[str, ...]) -> Callable[..., Tensor]:
+    """The expert's products: the skinny-GEMM kernel, or (``triton-attn``) the same arithmetic in
+    PyTorch ops for inductor to fuse around cuBLAS."""
+    return K.skinny_linear if attn == ("triton",) else K.linear_reference
+
+
+def _expert_mlp(
+    x: Tensor, n2w: Tensor, guw: Tensor, dw: Tensor, eps: float, mm: Callable[..., Tensor]
+) -> Tensor:
+    """The expert's SwiGLU block; with the skinny-GEMM kernel the norm and SwiGLU run inside the
+    gate|up product and the residual inside the down product."""
+    return mm(mm(x, guw, gated=True, norm=n2w, eps=eps), dw, res=x)
 
 
 def suffix_in(x: Tensor, c: Tensor, aw: Tensor, ab: Tensor, taw: Tensor, tow: Tensor, tob: Tensor) -> Tensor:
@@ -306,7 +319,8 @@ class SmolVLAEngine:
     a constant of the layer functions, so each choice is its own compiled graph).
     ``expert_kernels="triton"`` runs the expert layers through plug_vla.accel.kernels instead (one
     attention kernel per layer with RoPE and masks inside, skinny GEMMs with SwiGLU fused): fewer,
-    fuller kernels in the denoising loop; inference only (the kernels have no backward).
+    fuller kernels in the denoising loop; ``"triton-attn"`` the attention kernel only (products on
+    cuBLAS); inference only (the kernels have no backward).
 
     ``predict`` takes host numpy images (H, W, 3) or (3, H, W) uint8, the raw state and the
     instruction, and returns host numpy actions (H, raw action dim); ``capture()`` records it as
@@ -376,11 +390,16 @@ class SmolVLAEngine:
                 f"expert_attention: unknown SDPA backends {sorted(set(self.expert_attention) - set(SDPA_BACKENDS))}; "
                 f"known: {', '.join(SDPA_BACKENDS)}"
             )
-        if expert_kernels not in ("torch", "triton"):
-            raise ValueError(f"expert_kernels must be 'torch' or 'triton', got {expert_kernels!r}")
-        if expert_kernels == "triton" and self.expert_attention:
-            raise ValueError("expert_kernels='triton' brings its own attention: leave expert_attention empty")
-        self.kernels = expert_kernels == "triton"
+        if expert_kernels not in ("torch", "triton", "triton-attn"):
+            raise ValueError(
+                f"expert_kernels must be 'torch', 'triton' or 'triton-attn', got {expert_kernels!r}"
+            )
+        if expert_kernels != "torch" and self.expert_attention:
+            raise ValueError(
+                f"expert_kernels={expert_kernels!r} brings its own attention: leave expert_attention empty"
+            )
+        self.kernels = expert_kernels != "torch"
+        self.expert_kernels = expert_kernels
         self._functions(compile)
         self._pack_cache: dict[tuple[Any, ...], tuple[Any, Tensor]] = {}
         self.refresh()
@@ -827,7 +846,7 @@ class SmolVLAEngine:
         """The flow-matching loss of one batch (device tensors, raw state/actions): lerobot's
         ``SmolVLAPolicy.forward`` for the same noise and time. ``full``: gradients into the VLM too."""
         if self.kernels:
-            raise ContractError("SmolVLAEngine(expert_kernels='triton') is for inference: train with 'torch'")
+            raise ContractError("SmolVLAEngine(expert_kernels=...) is for inference: train with 'torch'")
         p = self.packs(cache_frozen=True)
         b = images.shape[0]
         st, aff = self.state_aff, self.action_aff

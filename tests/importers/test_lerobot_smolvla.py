@@ -348,6 +348,8 @@ def test_engine_expert_kernels_compute_the_same_chunk(imported: Path) -> None:
     ref = ref_engine.predict(*args, noise=s["noise"].clone())
     fast = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton")
     np.testing.assert_allclose(fast.predict(*args, noise=s["noise"].clone()), ref, rtol=0, atol=TOL)
+    attn_only = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton-attn")
+    np.testing.assert_allclose(attn_only.predict(*args, noise=s["noise"].clone()), ref, rtol=0, atol=TOL)
     torch._dynamo.reset()
     traced = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton", compile=("expert",),
                            compile_scope="stage", compile_backend="aot_eager")  # fmt: skip
