@@ -22,6 +22,8 @@ which is how CI checks the kernels themselves (tests/accel/test_kernels.py).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -247,6 +249,8 @@ if triton is not None:
         (64, 128, 8, 3),
     ]  # fmt: skip
     _MM_TUNED: dict[tuple[int, ...], tuple[int, int, int, int]] = {}
+    ATTN_CONFIGS = [(64, 4, 2), (128, 4, 2), (32, 4, 3), (64, 2, 2), (128, 8, 2)]  # (BK, warps, stages)
+    _ATTN_TUNED: dict[tuple[int, ...], tuple[int, int, int]] = {}
 
 
 def _block_q(n: int) -> int:
@@ -257,21 +261,64 @@ def _attn_launch(
     q: Tensor, k_pre: Tensor, v_pre: Tensor, mask: Tensor, cos: Tensor, sin: Tensor,
     k_suf: Tensor | None, v_suf: Tensor | None,
 ) -> Tensor:  # fmt: skip
-    b, n, h, d = q.shape
     if cos.stride() != sin.stride():
         raise ValueError("expert_attention: cos and sin must share their strides")
+    b, n, h, d = q.shape
     o = torch.empty(b, n, h * d, dtype=q.dtype, device=q.device)
+    joint = k_suf is not None and v_suf is not None
+    key = (b, n, h, d, k_pre.shape[1], k_pre.shape[2], int(joint), q.dtype.itemsize)
+    cfg = _tuned(
+        _ATTN_TUNED,
+        key,
+        ATTN_CONFIGS,
+        q,
+        lambda c: _attn_run(q, k_pre, v_pre, mask, cos, sin, k_suf, v_suf, o, c),
+    )
+    _attn_run(q, k_pre, v_pre, mask, cos, sin, k_suf, v_suf, o, cfg)
+    return o
+
+
+def _attn_run(
+    q: Tensor, k_pre: Tensor, v_pre: Tensor, mask: Tensor, cos: Tensor, sin: Tensor,
+    k_suf: Tensor | None, v_suf: Tensor | None, o: Tensor, cfg: tuple[int, int, int],
+) -> None:  # fmt: skip
+    b, n, h, d = q.shape
     joint = k_suf is not None and v_suf is not None
     ks = k_suf if k_suf is not None and joint else q
     vs = v_suf if v_suf is not None and joint else q
+    bk, warps, stages = cfg
     _attn_kernel[(b * h,)](
         q, k_pre, v_pre, ks, vs, mask, cos, sin, o,
         *q.stride(), *k_pre.stride(), *v_pre.stride(), *ks.stride(), *vs.stride(), *mask.stride(),
         *cos.stride(), *o.stride()[:2], n, k_pre.shape[2], 1.0 / d**0.5,
-        H=h, GP=h // k_pre.shape[1], GS=h // ks.shape[2], D=d, BQ=_block_q(n), BK=64, JOINT=joint,
-        PREC=_precision(q), num_warps=4, num_stages=2,
+        H=h, GP=h // k_pre.shape[1], GS=h // ks.shape[2], D=d, BQ=_block_q(n), BK=bk, JOINT=joint,
+        PREC=_precision(q), num_warps=warps, num_stages=stages,
     )  # fmt: skip
-    return o
+
+
+def _tuned(cache: dict, key: tuple, configs: list, x: Tensor, run: Callable[[Any], None]) -> Any:
+    """The fastest of ``configs`` for ``key``, timed once on first use (outside CUDA graph capture;
+    the interpreter and the CPU take the first)."""
+    if key in cache:
+        return cache[key]
+    if INTERPRET or x.device.type != "cuda":
+        return configs[0]
+    if torch.cuda.is_current_stream_capturing():
+        raise RuntimeError(
+            "plug_vla.accel.kernels: shape first seen during CUDA graph capture; run once before"
+        )
+    from triton.testing import do_bench
+
+    best, best_t = configs[0], float("inf")
+    for cfg in configs:
+        try:
+            t = do_bench(lambda c=cfg: run(c), warmup=5, rep=20)
+        except Exception:  # noqa: BLE001 - a config the card cannot run (shared memory) is skipped
+            continue
+        if t < best_t:
+            best, best_t = cfg, t
+    cache[key] = best
+    return best
 
 
 def _precision(x: Tensor) -> str:
@@ -296,33 +343,6 @@ def _mm_run(
     )  # fmt: skip
 
 
-def _mm_config(
-    x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool, norm: Tensor | None
-) -> tuple[int, int, int, int]:
-    """The fastest of ``MM_CONFIGS`` for this shape, timed on first use (outside graph capture)."""
-    key = (x.shape[0], n, x.shape[1], int(gated), int(norm is not None), x.dtype.itemsize)
-    if key in _MM_TUNED:
-        return _MM_TUNED[key]
-    if INTERPRET or x.device.type != "cuda":
-        return MM_CONFIGS[0]
-    if torch.cuda.is_current_stream_capturing():
-        raise RuntimeError(
-            "skinny_linear: shape first seen during CUDA graph capture; run once before capturing"
-        )
-    from triton.testing import do_bench
-
-    best, best_t = MM_CONFIGS[0], float("inf")
-    for cfg in MM_CONFIGS:
-        try:
-            t = do_bench(lambda c=cfg: _mm_run(x, w, y, n, gated, norm, 1e-6, None, c), warmup=5, rep=20)
-        except Exception:  # noqa: BLE001 - a config the card cannot run (shared memory) is skipped
-            continue
-        if t < best_t:
-            best, best_t = cfg, t
-    _MM_TUNED[key] = best
-    return best
-
-
 def _mm_launch(
     x: Tensor, w: Tensor, gated: bool, norm: Tensor | None, eps: float, res: Tensor | None
 ) -> Tensor:
@@ -335,7 +355,9 @@ def _mm_launch(
         if r2.stride(1) != 1:
             r2 = r2.contiguous()
     y = torch.empty(x2.shape[0], n, dtype=x.dtype, device=x.device)
-    _mm_run(x2, w, y, n, gated, norm, eps, r2, _mm_config(x2, w, y, n, gated, norm))
+    key = (x2.shape[0], n, k, int(gated), int(norm is not None), x.dtype.itemsize)
+    cfg = _tuned(_MM_TUNED, key, MM_CONFIGS, x2, lambda c: _mm_run(x2, w, y, n, gated, norm, eps, None, c))
+    _mm_run(x2, w, y, n, gated, norm, eps, r2, cfg)
     return y.view(*lead, n)
 
 
