@@ -266,6 +266,10 @@ def main() -> int:
             res["runs"].append({"name": v, "error": repr(e), "tb": traceback.format_exc()[-3000:]})
             save()
 
+    from plug_vla.accel import kernels as K
+
+    # what the Triton kernels' first-use timing chose, per shape (microseconds per launch in a graph)
+    res["kernel_timings"] = {str(k): v for k, v in K.TIMINGS.items()}
     # -- 4. floors -----------------------------------------------------------------------------
     prefix_tokens = (
         len(C.CAMS) * c["tokens_per_cam"]

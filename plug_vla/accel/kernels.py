@@ -194,8 +194,8 @@ if triton is not None:
     ):  # fmt: skip
         """Y[:, cols] = X @ W[cols].T for one block of BN columns (and BM rows). GATED: W's rows
         ``UP + cols`` are the up projection and Y = silu(X @ W[cols].T) * (X @ W[UP + cols].T).
-        NORM: X is first RMS-normalized with weight NW (every program reads its rows once more
-        for their norms; the rows are few). RES: Y += R. Rounded where the reference rounds."""
+        NORM: X RMS-normalized with weight NW, in the same pass: rms(x) @ W.T = rstd * ((x * NW) @
+        W.T), the rows' sums of squares gathered as their blocks stream by. RES: Y += R."""
         pn = tl.program_id(0)
         pm = tl.program_id(1)
         rm = pm * BM + tl.arange(0, BM)
@@ -204,17 +204,7 @@ if triton is not None:
         mm = rm < M
         nm = rn < N
         dt = Y.dtype.element_ty
-        rstd = tl.zeros((BM,), tl.float32)
-        if NORM:
-            ss = tl.zeros((BM,), tl.float32)
-            for k0 in range(0, K, BK):
-                kk = k0 + rk
-                x = tl.load(
-                    X + rm[:, None] * sxm + kk[None, :] * sxk, mask=mm[:, None] & (kk < K)[None, :], other=0.0
-                )
-                x = x.to(tl.float32)
-                ss += tl.sum(x * x, 1)
-            rstd = 1.0 / tl.sqrt(ss / K + eps)
+        ss = tl.zeros((BM,), tl.float32)
         acc = tl.zeros((BM, BN), tl.float32)
         acc2 = tl.zeros((BM, BN), tl.float32)
         for k0 in range(0, K, BK):
@@ -222,8 +212,10 @@ if triton is not None:
             km = kk < K
             x = tl.load(X + rm[:, None] * sxm + kk[None, :] * sxk, mask=mm[:, None] & km[None, :], other=0.0)
             if NORM:
+                xf = x.to(tl.float32)
+                ss += tl.sum(xf * xf, 1)
                 nw = tl.load(NW + kk, mask=km, other=0.0).to(tl.float32)
-                x = ((x.to(tl.float32) * rstd[:, None]).to(dt).to(tl.float32) * nw[None, :]).to(dt)
+                x = (xf * nw[None, :]).to(dt)
             w = tl.load(W + rn[:, None] * swn + kk[None, :] * swk, mask=nm[:, None] & km[None, :], other=0.0)
             acc += _dot(x, tl.trans(w), PREC)
             if GATED:
@@ -233,6 +225,10 @@ if triton is not None:
                     other=0.0,
                 )
                 acc2 += _dot(x, tl.trans(u), PREC)
+        if NORM:
+            rstd = 1.0 / tl.sqrt(ss / K + eps)
+            acc = acc * rstd[:, None]
+            acc2 = acc2 * rstd[:, None]
         if GATED:
             g = acc.to(dt).to(tl.float32)  # the reference rounds gate and up first
             acc = g / (1.0 + tl.exp(-g)) * acc2.to(dt).to(tl.float32)
@@ -242,14 +238,16 @@ if triton is not None:
             acc = acc.to(dt).to(tl.float32) + r
         tl.store(Y + rm[:, None] * sym + rn[None, :], acc.to(dt), mask=om)
 
-    # (BN, BK, warps, stages) tried once per (rows, N, K, gated) on the device; the interpreter
-    # (CPU tests) takes the first
-    MM_CONFIGS = [
-        (16, 128, 4, 4), (32, 128, 4, 4), (32, 64, 4, 4), (64, 64, 4, 3), (16, 256, 4, 3), (32, 256, 8, 3),
-        (64, 128, 8, 3),
+    # (BM, BN, BK, warps, stages), or None for PyTorch (cuBLAS and separate elementwise kernels):
+    # timed once per (rows, N, K, gated, norm) on the device; the interpreter (CPU tests) takes the
+    # first
+    MM_CONFIGS: list[tuple[int, int, int, int, int] | None] = [
+        (32, 16, 128, 4, 4), (16, 32, 128, 4, 4), (16, 64, 128, 4, 4), (32, 32, 128, 4, 4), (16, 16, 256, 4, 3),
+        (16, 32, 256, 4, 3), (16, 64, 64, 4, 4), (32, 64, 64, 4, 3), (16, 128, 64, 4, 4), (32, 16, 256, 4, 3), None,
     ]  # fmt: skip
-    _MM_TUNED: dict[tuple[int, ...], tuple[int, int, int, int]] = {}
-    ATTN_CONFIGS = [(64, 4, 2), (128, 4, 2), (32, 4, 3), (64, 2, 2), (128, 8, 2)]  # (BK, warps, stages)
+    _MM_TUNED: dict[tuple[int, ...], tuple[int, int, int, int, int] | None] = {}
+    # (BK, warps, stages); 256 keys: the whole prefix of a G0Tiny chunk in one block
+    ATTN_CONFIGS = [(64, 4, 2), (256, 4, 1), (256, 8, 1), (128, 4, 2), (32, 4, 3), (128, 8, 2)]
     _ATTN_TUNED: dict[tuple[int, ...], tuple[int, int, int]] = {}
 
 
@@ -297,8 +295,9 @@ def _attn_run(
 
 
 def _tuned(cache: dict, key: tuple, configs: list, x: Tensor, run: Callable[[Any], None]) -> Any:
-    """The fastest of ``configs`` for ``key``, timed once on first use (outside CUDA graph capture;
-    the interpreter and the CPU take the first)."""
+    """The fastest of ``configs`` for ``key``, chosen once on first use (outside CUDA graph capture;
+    the interpreter and the CPU take the first). Each candidate is timed as 20 launches replayed from
+    a CUDA graph, as the chunk runs them: a launch from Python costs more than these kernels take."""
     if key in cache:
         return cache[key]
     if INTERPRET or x.device.type != "cuda":
@@ -307,18 +306,43 @@ def _tuned(cache: dict, key: tuple, configs: list, x: Tensor, run: Callable[[Any
         raise RuntimeError(
             "plug_vla.accel.kernels: shape first seen during CUDA graph capture; run once before"
         )
-    from triton.testing import do_bench
-
     best, best_t = configs[0], float("inf")
     for cfg in configs:
         try:
-            t = do_bench(lambda c=cfg: run(c), warmup=5, rep=20)
+            t = _graph_time(lambda c=cfg: run(c))
         except Exception:  # noqa: BLE001 - a config the card cannot run (shared memory) is skipped
             continue
+        TIMINGS.setdefault(key, {})[str(cfg)] = round(t, 2)
         if t < best_t:
             best, best_t = cfg, t
     cache[key] = best
     return best
+
+
+TIMINGS: dict[tuple, dict[str, float]] = {}  # key -> microseconds per launch of each config tried
+
+
+def _graph_time(fn: Callable[[], None], n: int = 20, reps: int = 5) -> float:
+    """Microseconds per call of ``fn``, from a CUDA graph of ``n`` calls (median of ``reps``)."""
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        fn()  # compile and warm outside the capture
+    torch.cuda.current_stream().wait_stream(s)
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        for _ in range(n):
+            fn()
+    g.replay()
+    times = []
+    for _ in range(reps):
+        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        a.record()
+        g.replay()
+        b.record()
+        b.synchronize()
+        times.append(a.elapsed_time(b) * 1e3 / n)
+    return sorted(times)[reps // 2]
 
 
 def _precision(x: Tensor) -> str:
@@ -329,11 +353,13 @@ def _precision(x: Tensor) -> str:
 
 def _mm_run(
     x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool, norm: Tensor | None, eps: float,
-    res: Tensor | None, cfg: tuple[int, int, int, int],
+    res: Tensor | None, cfg: tuple[int, int, int, int, int] | None,
 ) -> None:  # fmt: skip
+    if cfg is None:
+        y.copy_(linear_reference(x, w, gated, norm, eps, res))
+        return
     m, k = x.shape
-    bn, bk, warps, stages = cfg
-    bm = max(16, min(64, triton.next_power_of_2(m)))
+    bm, bn, bk, warps, stages = cfg
     grid = (triton.cdiv(n, bn), triton.cdiv(m, bm))
     _mm_kernel[grid](
         x, w, y, norm if norm is not None else x, res if res is not None else y, m, n, k, *x.stride(),

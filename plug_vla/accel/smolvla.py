@@ -442,7 +442,7 @@ class SmolVLAEngine:
             "heads": self.e_heads,
             "hd": self.e_hd,
             "eps": self.e_eps,
-            "attn": ("triton",) if self.kernels else self.expert_attention,
+            "attn": (self.expert_kernels,) if self.kernels else self.expert_attention,
         }
         self.f_vis = bind("vision", vision_layer, heads=self.v_heads, eps=self.v_eps)
         self.f_llm = bind("llm", llm_layer, **kw)
