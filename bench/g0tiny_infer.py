@@ -222,7 +222,8 @@ def main() -> int:
             )
             for i in range(2)
         ]
-        r = record(name, host, ev, capture_s=cap, **extra, **split, final_bf16_vs_lerobot_fp32=max(chk))
+        r = record(name, host, ev, capture_s=cap, **extra, **split, **host_split(engine),
+                   final_bf16_vs_lerobot_fp32=max(chk))  # fmt: skip
         if name.removeprefix("ours_engine_") in profiles:
             try:
                 r["profile"] = profile_graphs(
@@ -305,6 +306,26 @@ def main() -> int:
         f"{f['byte_ms']:.2f} ms; per-stage floor {f['floor_ms']:.2f} ms")  # fmt: skip
     log("parity", json.dumps(res["parity"]))
     return 0 if res["parity"]["pass"] else 1
+
+
+def host_split(engine: Any, n: int = 50) -> dict[str, float]:
+    """Where a graphed call's host time goes (medians, ms): staging the inputs (host copies and
+    uploads), launching the graph, then the actions' copy back and the wait for the GPU."""
+    x = C.host_inputs(1, engine.size[0])[0]
+    imgs = C.engine_images(engine, x)
+    st, la, wa = [], [], []
+    for _ in range(n):
+        C.sync()
+        t0 = time.perf_counter()
+        engine.stage(imgs, x["state"], x["task"])
+        t1 = time.perf_counter()
+        engine.graph.replay()
+        t2 = time.perf_counter()
+        engine._bufs["h_out"].copy_(engine._bufs["out"], non_blocking=True)
+        C.sync()
+        t3 = time.perf_counter()
+        st.append((t1 - t0) * 1e3), la.append((t2 - t1) * 1e3), wa.append((t3 - t2) * 1e3)
+    return {"host_stage_ms": C.pct(st, 0.5), "host_launch_ms": C.pct(la, 0.5), "host_wait_ms": C.pct(wa, 0.5)}
 
 
 def graph_split(graphs: tuple[Any, Any, Any], n: int) -> dict[str, float]:

@@ -783,13 +783,14 @@ class SmolVLAEngine:
         b = self._bufs
         assert b is not None
         hi = b["h_img"].numpy()
-        for i, cam in enumerate(self.cams):
+        for i, cam in enumerate(self.cams):  # each camera's upload overlaps the next one's host copy
             hi[0, i] = images[cam.name]
+            b["img"][0, i].copy_(b["h_img"][0, i], non_blocking=True)
         ids, n = self.tokens(instruction)
         b["h_ids"][0] = torch.tensor(ids)
         b["h_tmask"][0] = torch.arange(self.text_len) < n
         b["h_state"].numpy()[0] = np.asarray(state, dtype=np.float32).reshape(-1)[: self.state_aff.raw_dim]
-        for k in ("img", "ids", "tmask", "state"):
+        for k in ("ids", "tmask", "state"):
             b[k].copy_(b["h_" + k], non_blocking=True)
         if noise is not None:
             b["noise"].copy_(noise.reshape(b["noise"].shape), non_blocking=True)
