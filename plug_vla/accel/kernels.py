@@ -190,12 +190,14 @@ if triton is not None:
     def _mm_kernel(
         X, W, Y, NW, R, M, N, K, sxm, sxk, swn, swk, sym, srm, UP, eps,
         BM: tl.constexpr, BN: tl.constexpr, BK: tl.constexpr, GATED: tl.constexpr, NORM: tl.constexpr,
-        RES: tl.constexpr, PREC: tl.constexpr,
+        RES: tl.constexpr, PREC: tl.constexpr, SWAP: tl.constexpr,
     ):  # fmt: skip
         """Y[:, cols] = X @ W[cols].T for one block of BN columns (and BM rows). GATED: W's rows
         ``UP + cols`` are the up projection and Y = silu(X @ W[cols].T) * (X @ W[UP + cols].T).
         NORM: X RMS-normalized with weight NW, in the same pass: rms(x) @ W.T = rstd * ((x * NW) @
-        W.T), the rows' sums of squares gathered as their blocks stream by. RES: Y += R."""
+        W.T), the rows' sums of squares gathered as their blocks stream by. RES: Y += R. SWAP:
+        computed as (W @ X.T).T, the weight rows as the MMA's long side (Hopper's warpgroup MMA
+        wants 64 of them; the 16-32 activation rows are the short side), as cuBLAS does here."""
         pn = tl.program_id(0)
         pm = tl.program_id(1)
         rm = pm * BM + tl.arange(0, BM)
@@ -205,8 +207,12 @@ if triton is not None:
         nm = rn < N
         dt = Y.dtype.element_ty
         ss = tl.zeros((BM,), tl.float32)
-        acc = tl.zeros((BM, BN), tl.float32)
-        acc2 = tl.zeros((BM, BN), tl.float32)
+        if SWAP:
+            acc = tl.zeros((BN, BM), tl.float32)
+            acc2 = tl.zeros((BN, BM), tl.float32)
+        else:
+            acc = tl.zeros((BM, BN), tl.float32)
+            acc2 = tl.zeros((BM, BN), tl.float32)
         for k0 in range(0, K, BK):
             kk = k0 + rk
             km = kk < K
@@ -217,14 +223,23 @@ if triton is not None:
                 nw = tl.load(NW + kk, mask=km, other=0.0).to(tl.float32)
                 x = (xf * nw[None, :]).to(dt)
             w = tl.load(W + rn[:, None] * swn + kk[None, :] * swk, mask=nm[:, None] & km[None, :], other=0.0)
-            acc += _dot(x, tl.trans(w), PREC)
+            if SWAP:
+                acc += _dot(w, tl.trans(x), PREC)
+            else:
+                acc += _dot(x, tl.trans(w), PREC)
             if GATED:
                 u = tl.load(
                     W + (UP + rn[:, None]) * swn + kk[None, :] * swk,
                     mask=nm[:, None] & km[None, :],
                     other=0.0,
                 )
-                acc2 += _dot(x, tl.trans(u), PREC)
+                if SWAP:
+                    acc2 += _dot(u, tl.trans(x), PREC)
+                else:
+                    acc2 += _dot(x, tl.trans(u), PREC)
+        if SWAP:
+            acc = tl.trans(acc)
+            acc2 = tl.trans(acc2)
         if NORM:
             rstd = 1.0 / tl.sqrt(ss / K + eps)
             acc = acc * rstd[:, None]
@@ -238,14 +253,17 @@ if triton is not None:
             acc = acc.to(dt).to(tl.float32) + r
         tl.store(Y + rm[:, None] * sym + rn[None, :], acc.to(dt), mask=om)
 
-    # (BM, BN, BK, warps, stages), or None for PyTorch (cuBLAS and separate elementwise kernels):
-    # timed once per (rows, N, K, gated, norm) on the device; the interpreter (CPU tests) takes the
-    # first
-    MM_CONFIGS: list[tuple[int, int, int, int, int] | None] = [
-        (32, 16, 128, 4, 4), (16, 32, 128, 4, 4), (16, 64, 128, 4, 4), (32, 32, 128, 4, 4), (16, 16, 256, 4, 3),
-        (16, 32, 256, 4, 3), (16, 64, 64, 4, 4), (32, 64, 64, 4, 3), (16, 128, 64, 4, 4), (32, 16, 256, 4, 3), None,
+    # (BM, BN, BK, warps, stages, swap), or None for PyTorch (cuBLAS and separate elementwise
+    # kernels): timed once per (rows, N, K, gated, norm) on the device; the interpreter (CPU tests)
+    # runs the first and, in the tests, every one
+    MM_CONFIGS: list[tuple[int, int, int, int, int, bool] | None] = [
+        (32, 64, 128, 4, 3, True), (32, 16, 128, 4, 4, False), (16, 32, 128, 4, 4, False),
+        (16, 64, 128, 4, 4, False), (32, 32, 128, 4, 4, False), (16, 16, 256, 4, 3, False),
+        (16, 32, 256, 4, 3, False), (32, 64, 64, 4, 3, False), (32, 16, 256, 4, 3, False),
+        (32, 64, 64, 4, 4, True), (16, 64, 128, 4, 3, True), (32, 128, 64, 4, 3, True), (32, 64, 256, 4, 2, True),
+        (32, 32, 128, 4, 3, True), None,
     ]  # fmt: skip
-    _MM_TUNED: dict[tuple[int, ...], tuple[int, int, int, int, int] | None] = {}
+    _MM_TUNED: dict[tuple[int, ...], tuple[int, int, int, int, int, bool] | None] = {}
     # (BK, warps, stages); 256 keys: the whole prefix of a G0Tiny chunk in one block
     ATTN_CONFIGS = [(64, 4, 2), (256, 4, 1), (256, 8, 1), (128, 4, 2), (32, 4, 3), (128, 8, 2)]
     _ATTN_TUNED: dict[tuple[int, ...], tuple[int, int, int]] = {}
@@ -353,19 +371,19 @@ def _precision(x: Tensor) -> str:
 
 def _mm_run(
     x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool, norm: Tensor | None, eps: float,
-    res: Tensor | None, cfg: tuple[int, int, int, int, int] | None,
+    res: Tensor | None, cfg: tuple[int, int, int, int, int, bool] | None,
 ) -> None:  # fmt: skip
     if cfg is None:
         y.copy_(linear_reference(x, w, gated, norm, eps, res))
         return
     m, k = x.shape
-    bm, bn, bk, warps, stages = cfg
+    bm, bn, bk, warps, stages, swap = cfg
     grid = (triton.cdiv(n, bn), triton.cdiv(m, bm))
     _mm_kernel[grid](
         x, w, y, norm if norm is not None else x, res if res is not None else y, m, n, k, *x.stride(),
         *w.stride(), y.stride(0), res.stride(0) if res is not None else 0, n if gated else 0, eps,
         BM=bm, BN=bn, BK=bk, GATED=gated, NORM=norm is not None, RES=res is not None, PREC=_precision(x),
-        num_warps=warps, num_stages=stages,
+        SWAP=swap, num_warps=warps, num_stages=stages,
     )  # fmt: skip
 
 

@@ -52,6 +52,15 @@ for dt in (torch.float32, torch.bfloat16):
                 err = ((got.float() - ref.float()).abs().max() / ref.float().abs().max()).item()
                 out.append({"op": "linear", "dtype": str(dt), "shape": [m, k, n], "gated": gated,
                             "norm": norm is not None, "err": err})
+x, w, nw = torch.randn(32, 100), torch.randn(80, 100), torch.rand(100) + 0.5
+for cfg in K.MM_CONFIGS:  # every tile shape the device may choose, both orientations
+    for gated, norm, res in ((True, nw, None), (False, None, torch.randn(32, 80))):
+        n = 40 if gated else 80
+        y = torch.empty(32, n)
+        K._mm_run(x, w, y, n, gated, norm, 1e-6, res, cfg)
+        ref = K.linear_reference(x, w, gated, norm, 1e-6, res)
+        err = ((y - ref).abs().max() / ref.abs().max()).item()
+        out.append({"op": "linear", "dtype": "torch.float32", "config": str(cfg), "gated": gated, "err": err})
 print("RESULT " + json.dumps(out))
 """
 
@@ -68,7 +77,7 @@ def interpreted(code: str, *args: str) -> str:
 def test_triton_kernels_match_their_reference_when_interpreted() -> None:
     line = next(x for x in interpreted(KERNEL_CHECKS).splitlines() if x.startswith("RESULT "))
     rows = json.loads(line.removeprefix("RESULT "))
-    assert len(rows) == 2 * (3 * 2 + 3 * 4)
+    assert len(rows) == 2 * (3 * 2 + 3 * 4) + 2 * len(K.MM_CONFIGS)
     for r in rows:
         # float32: to rounding. bfloat16: loose, since the interpreter truncates where the GPU rounds
         # to nearest (about half of all float32 -> bfloat16 casts land one ulp low): it checks the
