@@ -10,9 +10,11 @@ arithmetic (bench/NOTES.md, the kernel profile of session 6). Two kernels cut bo
   mask and the causal mask of the action tokens applied inside, output written as (B, N, H * D)
   for the output projection.
 - ``skinny_linear``: ``x @ w.T`` for few rows, one program per block of output columns, each
-  streaming its slice of the weights once (cuBLAS launches too few blocks at 32 rows); ``gated``
-  also applies SwiGLU (``silu(x @ gate.T) * (x @ up.T)``) to a gate|up weight, so the gate and up
-  outputs are never written.
+  streaming its slice of the weights once, with the layer's elementwise work inside: the RMS norm
+  before (``norm``), SwiGLU on a gate|up weight (``gated``: gate and up never written), the
+  residual after (``res``). The tile shape (and whether to run it swapped, weight rows on the MMA's
+  long side) is chosen per shape by timing, with cuBLAS plus separate elementwise kernels among
+  the candidates.
 
 Both are ``torch.library`` custom ops (opaque to inductor, recorded by CUDA graphs) with a plain
 PyTorch implementation on the CPU. ``TRITON_INTERPRET=1`` runs the Triton code on CPU tensors,
