@@ -316,8 +316,9 @@ def _attn_run(
 
 def _tuned(cache: dict, key: tuple, configs: list, x: Tensor, run: Callable[[Any], None]) -> Any:
     """The fastest of ``configs`` for ``key``, chosen once on first use (outside CUDA graph capture;
-    the interpreter and the CPU take the first). Each candidate is timed as 20 launches replayed from
-    a CUDA graph, as the chunk runs them: a launch from Python costs more than these kernels take."""
+    the interpreter and the CPU take the first). Each candidate is timed as launches replayed from a
+    CUDA graph, as the chunk runs them (a launch from Python costs more than these kernels take),
+    with the L2 cache cold (``_graph_time``)."""
     if key in cache:
         return cache[key]
     if INTERPRET or x.device.type != "cuda":
@@ -343,26 +344,40 @@ TIMINGS: dict[tuple, dict[str, float]] = {}  # key -> microseconds per launch of
 
 
 def _graph_time(fn: Callable[[], None], n: int = 20, reps: int = 5) -> float:
-    """Microseconds per call of ``fn``, from a CUDA graph of ``n`` calls (median of ``reps``)."""
+    """Microseconds per call of ``fn`` with the L2 cache cold, as the chunk meets its weights (16
+    layers of other weights stream between two uses of one): a CUDA graph of ``n`` calls, each
+    after a write that evicts L2, less a graph of the writes alone (median of ``reps``)."""
+    flush = torch.empty(_FLUSH_BYTES, dtype=torch.uint8, device="cuda")
     s = torch.cuda.Stream()
     s.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(s):
         fn()  # compile and warm outside the capture
     torch.cuda.current_stream().wait_stream(s)
-    g = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(g):
-        for _ in range(n):
-            fn()
-    g.replay()
+    graphs = []
+    for with_fn in (True, False):
+        g = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(g):
+            for _ in range(n):
+                flush.zero_()
+                if with_fn:
+                    fn()
+        g.replay()
+        graphs.append(g)
     times = []
     for _ in range(reps):
-        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        a.record()
-        g.replay()
-        b.record()
-        b.synchronize()
-        times.append(a.elapsed_time(b) * 1e3 / n)
+        per = []
+        for g in graphs:
+            a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            a.record()
+            g.replay()
+            b.record()
+            b.synchronize()
+            per.append(a.elapsed_time(b) * 1e3 / n)
+        times.append(per[0] - per[1])
     return sorted(times)[reps // 2]
+
+
+_FLUSH_BYTES = 128 * 2**20  # more than any current GPU's L2 (50 MB on an H100)
 
 
 def _precision(x: Tensor) -> str:
