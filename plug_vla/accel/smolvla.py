@@ -153,8 +153,9 @@ def expert_joint(
     attn: tuple[str, ...] = (),
 ) -> Tensor:  # fmt: skip
     """Expert layer attending to [the backbone layer's own K/V (expanded), the action tokens' K/V].
-    ``attn`` ``("triton",)``: through plug_vla.accel.kernels (``("triton-attn",)``: its attention only) (prefix K/V unexpanded, ``mask`` the
-    prefix's (B, P) additive mask, the action tokens' causal mask applied in the kernel)."""
+    ``attn`` ``("triton",)``: through plug_vla.accel.kernels, ``("triton-attn",)``: its attention
+    kernel only; then the prefix K/V come unexpanded, ``mask`` is the prefix's (B, P) additive mask
+    and the kernel applies the action tokens' causal mask."""
     b, n, _ = x.shape
     if attn in KERNEL_MODES:
         mm = _products(attn)
