@@ -36,6 +36,9 @@ def test_infer_tiny(tmp_path: Path) -> None:
     par = res["parity"]
     assert par["pass"]
     assert max(par["engine_fp32_vs_lerobot_fp32"] + par["policy_fp32_vs_lerobot_fp32"]) < 1e-5
+    # each engine kind's own chunk is checked before it is timed
+    assert set(par["kinds_vs_lerobot_fp32"]) == {"stage", "stage_math"}
+    assert max(max(v) for v in par["kinds_vs_lerobot_fp32"].values()) < 1e-5
     names = [r["name"] for r in res["runs"]]
     assert names == [
         "lerobot_fp32", "ours_policy_modules_fp32", "ours_engine_eager", "ours_engine_stage", "ours_engine_stage_math",
