@@ -52,7 +52,7 @@ def main() -> int:
         "compile_scope='stage'; eager on the CPU), stage_graph (stage + CUDA graph); compile_at, stage_at "
         "and their _graph forms: the same with inductor's max-autotune-no-cudagraphs mode; stage_math, "
         "stage_eff (+ _graph): stage with the expert's attention on SDPA's math / memory-efficient kernel; "
-        "stage_tri, compile_tri (+ _graph): the expert layers through the Triton kernels (plug_vla.accel.kernels); "
+        "stage_tri (+ _graph): the expert layers through the Triton kernels (plug_vla.accel.kernels); "
         "stage_tria (+ _graph): its attention kernel only",
     )
     ap.add_argument(
@@ -354,7 +354,6 @@ ENGINE_KINDS: dict[str, Callable[[bool], dict[str, Any]]] = {
     # skinny GEMMs with SwiGLU fused); on the CPU their PyTorch reference (TRITON_INTERPRET=1: the
     # Triton code itself, interpreted)
     "stage_tri": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton"},
-    "compile_tri": lambda gpu: {"compile": True, "expert_kernels": "triton"},
     "stage_tria": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton-attn"},
 }
 

@@ -51,13 +51,24 @@ def available(device: torch.device | str) -> bool:
 # ---------------------------------------------------------------------------------------------
 
 
-def _rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """x (B, N, h, D); cos/sin (B, N, D / 2) float32: the engine's ``apply_rope``, heads second-last."""
+def rms(x: Tensor, w: Tensor, eps: float) -> Tensor:
+    """RMS norm, rounded as lerobot's (float32 statistics, scaled in ``x``'s dtype)."""
+    h = x.float()
+    h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)
+    return w * h.to(x.dtype)
+
+
+def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Rotary embedding in float32 (lerobot's apply_rope); ``cos``/``sin`` broadcast over ``x``."""
     d = x.shape[-1] // 2
     xf = x.float()
-    c, s = cos[:, :, None], sin[:, :, None]
     x1, x2 = xf[..., :d], xf[..., d:]
-    return torch.cat([x1 * c - x2 * s, x2 * c + x1 * s], -1).to(x.dtype)
+    return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], -1).to(x.dtype)
+
+
+def _rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """x (B, N, h, D), cos/sin (B, N, D / 2): ``apply_rope`` with the heads second-last."""
+    return apply_rope(x, cos[:, :, None], sin[:, :, None])
 
 
 def attention_reference(
@@ -90,8 +101,7 @@ def linear_reference(
 ) -> Tensor:  # fmt: skip
     """See ``skinny_linear``."""
     if norm is not None:
-        h = x.float()
-        x = norm * (h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)).to(x.dtype)
+        x = rms(x, norm, eps)
     y = F.linear(x, w)
     if gated:
         g, u = y.chunk(2, -1)
@@ -113,6 +123,24 @@ if triton is not None:
         else:
             r = tl.dot(a, b, input_precision=PREC)
         return r
+
+    @triton.jit
+    def _rope_rows(ptr, rd, rot, sd, m, cos, sin, sign, dt: tl.constexpr):
+        """Rows at ``ptr`` (columns ``rd``, stride ``sd``) rotated by RoPE, rounded to ``dt`` (the
+        reference rounds there); ``rot`` is each column's RoPE partner, ``sign`` its sign."""
+        x = tl.load(ptr + rd[None, :] * sd, mask=m, other=0.0).to(tl.float32)
+        xr = tl.load(ptr + rot[None, :] * sd, mask=m, other=0.0).to(tl.float32)
+        return (x * cos + sign * xr * sin).to(dt)
+
+    @triton.jit
+    def _softmax_step(s, v, m_i, l_i, acc, PREC: tl.constexpr):
+        """One block of keys into the running (max, sum, output) of an online softmax."""
+        m_new = tl.maximum(m_i, tl.max(s, 1))
+        alpha = tl.exp(m_i - m_new)
+        p = tl.exp(s - m_new[:, None])
+        l_i = l_i * alpha + tl.sum(p, 1)
+        acc = acc * alpha[:, None] + _dot(p.to(v.dtype), v, PREC)
+        return m_new, l_i, acc
 
     @triton.jit
     def _attn_kernel(
@@ -137,10 +165,9 @@ if triton is not None:
         qm = rq[:, None] < NQ
         cos = tl.load(COS + cs_off, mask=qm, other=0.0)
         sin = tl.load(SIN + cs_off, mask=qm, other=0.0)
-        qo = Q + b * sqb + rq[:, None] * sqn + h * sqh
-        q = tl.load(qo + rd[None, :] * sqd, mask=qm, other=0.0).to(tl.float32)
-        qr = tl.load(qo + rot[None, :] * sqd, mask=qm, other=0.0).to(tl.float32)
-        q = (q * cos + sign * qr * sin).to(Q.dtype.element_ty)
+        q = _rope_rows(
+            Q + b * sqb + rq[:, None] * sqn + h * sqh, rd, rot, sqd, qm, cos, sin, sign, Q.dtype.element_ty
+        )
         m_i = tl.full((BQ,), -3.0e38, tl.float32)
         l_i = tl.zeros((BQ,), tl.float32)
         acc = tl.zeros((BQ, D), tl.float32)
@@ -160,29 +187,27 @@ if triton is not None:
             )
             add = tl.load(MASK + b * smb + rk * smp, mask=km, other=-3.0e38).to(tl.float32)
             s = _dot(q, tl.trans(k), PREC) * scale + add[None, :]
-            m_new = tl.maximum(m_i, tl.max(s, 1))
-            alpha = tl.exp(m_i - m_new)
-            p = tl.exp(s - m_new[:, None])
-            l_i = l_i * alpha + tl.sum(p, 1)
-            acc = acc * alpha[:, None] + _dot(p.to(v.dtype), v, PREC)
-            m_i = m_new
+            m_i, l_i, acc = _softmax_step(s, v, m_i, l_i, acc, PREC)
         if JOINT:
             hs = h // GS
-            ko = KS + b * sksb + rq[:, None] * sksn + hs * sksh
-            k = tl.load(ko + rd[None, :] * sksd, mask=qm, other=0.0).to(tl.float32)
-            kr = tl.load(ko + rot[None, :] * sksd, mask=qm, other=0.0).to(tl.float32)
-            k = (k * cos + sign * kr * sin).to(Q.dtype.element_ty)
+            k = _rope_rows(
+                KS + b * sksb + rq[:, None] * sksn + hs * sksh,
+                rd,
+                rot,
+                sksd,
+                qm,
+                cos,
+                sin,
+                sign,
+                Q.dtype.element_ty,
+            )
             v = tl.load(
                 VS + b * svsb + rq[:, None] * svsn + hs * svsh + rd[None, :] * svsd, mask=qm, other=0.0
             )
             s = _dot(q, tl.trans(k), PREC) * scale
             ok = (rq[None, :] <= rq[:, None]) & (rq[None, :] < NQ)
             s = tl.where(ok, s, -3.0e38)
-            m_new = tl.maximum(m_i, tl.max(s, 1))
-            alpha = tl.exp(m_i - m_new)
-            p = tl.exp(s - m_new[:, None])
-            l_i = l_i * alpha + tl.sum(p, 1)
-            acc = acc * alpha[:, None] + _dot(p.to(v.dtype), v, PREC)
+            m_i, l_i, acc = _softmax_step(s, v, m_i, l_i, acc, PREC)
         out = acc / l_i[:, None]
         tl.store(
             OUT + b * sob + rq[:, None] * son + h * D + rd[None, :], out.to(OUT.dtype.element_ty), mask=qm
@@ -327,15 +352,18 @@ def _tuned(cache: dict, key: tuple, configs: list, x: Tensor, run: Callable[[Any
         raise RuntimeError(
             "plug_vla.accel.kernels: shape first seen during CUDA graph capture; run once before"
         )
-    best, best_t = configs[0], float("inf")
+    best, best_t, err = configs[0], float("inf"), None
     for cfg in configs:
         try:
             t = _graph_time(lambda c=cfg: run(c))
-        except Exception:  # noqa: BLE001 - a config the card cannot run (shared memory) is skipped
+        except Exception as e:  # noqa: BLE001 - a config the card cannot run (shared memory) is skipped
+            err = e
             continue
         TIMINGS.setdefault(key, {})[str(cfg)] = round(t, 2)
         if t < best_t:
             best, best_t = cfg, t
+    if best_t == float("inf"):
+        raise RuntimeError(f"plug_vla.accel.kernels: no candidate ran for {key}") from err
     cache[key] = best
     return best
 

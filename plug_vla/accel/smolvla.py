@@ -35,6 +35,7 @@ from torch import Tensor
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from plug_vla.accel import kernels as K
+from plug_vla.accel.kernels import apply_rope, rms
 from plug_vla.backbones.hf_vlm import resize_images
 from plug_vla.contracts import ContractError
 from plug_vla.heads.flow import time_code
@@ -44,24 +45,11 @@ from plug_vla.heads.flow import time_code
 # ---------------------------------------------------------------------------------------------
 
 
-def rms(x: Tensor, w: Tensor, eps: float) -> Tensor:
-    h = x.float()
-    h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)
-    return w * h.to(x.dtype)
-
-
 def rope_tables(pos: Tensor, dim: int, base: float) -> tuple[Tensor, Tensor]:
     """(B, L) positions -> cos, sin of shape (B, 1, L, dim / 2), float32 (lerobot's apply_rope)."""
     inv = base ** ((2.0 / dim) * torch.arange(dim // 2, dtype=torch.float32, device=pos.device))
     ang = pos.to(torch.float32)[:, None, :, None] / inv
     return torch.cos(ang), torch.sin(ang)
-
-
-def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    d = x.shape[-1] // 2
-    xf = x.float()
-    x1, x2 = xf[..., :d], xf[..., d:]
-    return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], -1).to(x.dtype)
 
 
 SDPA_BACKENDS = {
@@ -399,7 +387,6 @@ class SmolVLAEngine:
             raise ValueError(
                 f"expert_kernels={expert_kernels!r} brings its own attention: leave expert_attention empty"
             )
-        self.kernels = expert_kernels != "torch"
         self.expert_kernels = expert_kernels
         self._functions(compile)
         self._pack_cache: dict[tuple[Any, ...], tuple[Any, Tensor]] = {}
@@ -407,6 +394,11 @@ class SmolVLAEngine:
         self.graph: Any = None
         self._bufs: dict[str, Tensor] | None = None
         self.gen = torch.Generator(device=self.device).manual_seed(0)
+
+    @property
+    def kernels(self) -> bool:
+        """Whether the expert layers run through plug_vla.accel.kernels."""
+        return self.expert_kernels != "torch"
 
     # -- setup ---------------------------------------------------------------------------------
     def _functions(self, compile: bool | Iterable[str]) -> None:
