@@ -53,7 +53,8 @@ def main() -> int:
         "and their _graph forms: the same with inductor's max-autotune-no-cudagraphs mode; stage_math, "
         "stage_eff (+ _graph): stage with the expert's attention on SDPA's math / memory-efficient kernel; "
         "stage_tri (+ _graph): the expert layers through the Triton kernels (plug_vla.accel.kernels); "
-        "stage_tria (+ _graph): its attention kernel only",
+        "stage_tria (+ _graph): its attention kernel only; stage_tri_nopdl (+ _graph): stage_tri without "
+        "programmatic dependent launch",
     )
     ap.add_argument(
         "--profile",
@@ -86,6 +87,7 @@ def main() -> int:
     def save() -> None:
         (out / "g0tiny_infer.json").write_text(json.dumps(res, indent=1, default=str))
 
+    from plug_vla.accel import kernels as K
     from plug_vla.accel.smolvla import SmolVLAEngine
 
     work = Path(tempfile.mkdtemp(prefix="g0tiny_"))
@@ -239,6 +241,8 @@ def main() -> int:
             log(f"!! skipping {v}: {C.time_left():.0f} s left before the call's deadline")
             res["runs"].append({"name": v, "error": "skipped: deadline"})
             continue
+        pdl = K.PDL
+        K.PDL = pdl and "nopdl" not in v  # read when the kernels are launched and captured
         try:
             if v == "policy":
                 host, ev = C.time_calls(
@@ -266,8 +270,8 @@ def main() -> int:
             log(f"!! variant {v} failed: {e!r}")
             res["runs"].append({"name": v, "error": repr(e), "tb": traceback.format_exc()[-3000:]})
             save()
-
-    from plug_vla.accel import kernels as K
+        finally:
+            K.PDL = pdl
 
     # what the Triton kernels' first-use timing chose, per shape (microseconds per launch in a graph)
     res["kernel_timings"] = {str(k): v for k, v in K.TIMINGS.items()}
@@ -325,7 +329,28 @@ def host_split(engine: Any, n: int = 50) -> dict[str, float]:
         C.sync()
         t3 = time.perf_counter()
         st.append((t1 - t0) * 1e3), la.append((t2 - t1) * 1e3), wa.append((t3 - t2) * 1e3)
-    return {"host_stage_ms": C.pct(st, 0.5), "host_launch_ms": C.pct(la, 0.5), "host_wait_ms": C.pct(wa, 0.5)}
+    # the staging's own parts (the engine's buffers, as ``stage`` fills them): frames into pinned
+    # memory, their uploads enqueued, then the instruction (cycling, so re-staged), state and noise
+    b, parts = engine._bufs, {"copy": [], "upload": [], "rest": []}
+    xs = C.host_inputs(4, engine.size[0])
+    for i in range(n):
+        C.sync()
+        t0 = time.perf_counter()
+        for j, cam in enumerate(engine.cams):
+            b["h_img"][0, j].copy_(torch.from_numpy(imgs[cam.name]))
+        t1 = time.perf_counter()
+        for j in range(len(engine.cams)):
+            b["img"][0, j].copy_(b["h_img"][0, j], non_blocking=True)
+        t2 = time.perf_counter()
+        C.sync()
+        t3 = time.perf_counter()
+        engine.stage(C.engine_images(engine, xs[i % 4]), xs[i % 4]["state"], xs[i % 4]["task"])
+        t4 = time.perf_counter()
+        parts["copy"].append((t1 - t0) * 1e3), parts["upload"].append((t2 - t1) * 1e3)
+        parts["rest"].append((t4 - t3) * 1e3)
+    return {"host_stage_ms": C.pct(st, 0.5), "host_launch_ms": C.pct(la, 0.5), "host_wait_ms": C.pct(wa, 0.5),
+            "host_frames_copy_ms": C.pct(parts["copy"], 0.5), "host_frames_upload_ms": C.pct(parts["upload"], 0.5),
+            "host_stage_cycling_ms": C.pct(parts["rest"], 0.5)}  # fmt: skip
 
 
 def graph_split(graphs: tuple[Any, Any, Any], n: int) -> dict[str, float]:
@@ -355,6 +380,8 @@ ENGINE_KINDS: dict[str, Callable[[bool], dict[str, Any]]] = {
     # Triton code itself, interpreted)
     "stage_tri": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton"},
     "stage_tria": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton-attn"},
+    # stage_tri without programmatic dependent launch (plug_vla.accel.kernels.PDL off while it runs)
+    "stage_tri_nopdl": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton"},
 }
 
 

@@ -39,6 +39,11 @@ except ImportError:  # pragma: no cover - triton ships with CUDA builds of torch
 
 INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
 MAX_ROWS = 128  # skinny_linear's kernel serves at most this many rows (more: F.linear)
+# Programmatic dependent launch on Hopper and later (each kernel's start overlaps the previous
+# kernel's end); PLUG_VLA_PDL=0 turns it off. Read when a kernel is launched (or captured).
+PDL = os.environ.get("PLUG_VLA_PDL", "1") == "1"
+AttnConfig = tuple[int, int, int] | tuple[str, int, int]
+MMConfig = tuple[int, int, int, int, int, bool] | tuple[str, int, int, int, bool] | None
 
 
 def available(device: torch.device | str) -> bool:
@@ -143,16 +148,47 @@ if triton is not None:
         return m_new, l_i, acc
 
     @triton.jit
+    def _gdc():
+        """Programmatic dependent launch (Hopper): wait for the previous kernel to finish (its writes
+        visible), then let the next one launch, so that its start (and its weight loads) overlap this
+        kernel's work instead of following it. Nothing this kernel writes, nor anything the previous
+        kernel wrote, may be touched before this."""
+        tl.extra.cuda.gdc_wait()
+        tl.extra.cuda.gdc_launch_dependents()
+
+    @triton.jit
+    def _mm_finish(
+        acc, acc2, ss, Y, R, rm, rn, mm, nm, sym, srm, K, eps,
+        GATED: tl.constexpr, NORM: tl.constexpr, RES: tl.constexpr,
+    ):  # fmt: skip
+        """The product's epilogue: RMS scale (rows' sums of squares ``ss``), SwiGLU, residual, store."""
+        dt = Y.dtype.element_ty
+        if NORM:
+            rstd = 1.0 / tl.sqrt(ss / K + eps)
+            acc = acc * rstd[:, None]
+            acc2 = acc2 * rstd[:, None]
+        if GATED:
+            g = acc.to(dt).to(tl.float32)  # the reference rounds gate and up first
+            acc = g / (1.0 + tl.exp(-g)) * acc2.to(dt).to(tl.float32)
+        om = mm[:, None] & nm[None, :]
+        if RES:
+            r = tl.load(R + rm[:, None] * srm + rn[None, :], mask=om, other=0.0).to(tl.float32)
+            acc = acc.to(dt).to(tl.float32) + r
+        tl.store(Y + rm[:, None] * sym + rn[None, :], acc.to(dt), mask=om)
+
+    @triton.jit
     def _attn_kernel(
         Q, KP, VP, KS, VS, MASK, COS, SIN, OUT,
         sqb, sqn, sqh, sqd, skpb, skph, skpn, skpd, svpb, svph, svpn, svpd, sksb, sksn, sksh, sksd,
         svsb, svsn, svsh, svsd, smb, smp, scb, scn, scd, sob, son,
         NQ, NP, scale,
         H: tl.constexpr, GP: tl.constexpr, GS: tl.constexpr, D: tl.constexpr, BQ: tl.constexpr,
-        BK: tl.constexpr, JOINT: tl.constexpr, PREC: tl.constexpr,
+        BK: tl.constexpr, JOINT: tl.constexpr, PREC: tl.constexpr, PDL: tl.constexpr,
     ):  # fmt: skip
         """One program per (batch, head): all NQ query rows against the prefix keys in blocks of BK
         (additive mask), then, for joint layers, the action tokens' own keys (causal)."""
+        if PDL:
+            _gdc()
         pid = tl.program_id(0)
         b = pid // H
         h = pid % H
@@ -214,10 +250,102 @@ if triton is not None:
         )
 
     @triton.jit
+    def _attn_split_kernel(
+        Q, KP, VP, KS, VS, MASK, COS, SIN, OUT, WS, CNT,
+        sqb, sqn, sqh, sqd, skpb, skph, skpn, skpd, svpb, svph, svpn, svpd, sksb, sksn, sksh, sksd,
+        svsb, svsn, svsh, svsd, smb, smp, scb, scn, scd, sob, son,
+        NQ, NP, scale,
+        H: tl.constexpr, GP: tl.constexpr, GS: tl.constexpr, D: tl.constexpr, BQ: tl.constexpr,
+        BK: tl.constexpr, NB: tl.constexpr, JOINT: tl.constexpr, PREC: tl.constexpr, PDL: tl.constexpr,
+    ):  # fmt: skip
+        """``_attn_kernel`` split over keys: program (batch * head, j) takes the prefix's key block j
+        (j < NB) or, for joint layers, the action tokens' own keys (j == NB), so that a layer runs
+        H * (NB + JOINT) programs instead of H. The prefix block is loaded before the PDL wait (the
+        prefix K/V and mask are written once per chunk, never by the kernel just before). Each
+        program leaves its softmax partial (row max, row sum, unnormalized output) in the
+        workspace and counts itself; the head's last program merges the partials in block order."""
+        pid = tl.program_id(0)
+        j = tl.program_id(1)
+        b = pid // H
+        h = pid % H
+        hp = h // GP
+        rq = tl.arange(0, BQ)
+        rd = tl.arange(0, D)
+        rk = j * BK + tl.arange(0, BK)
+        km = rk < NP  # empty for the action-token program (j == NB)
+        k = tl.load(
+            KP + b * skpb + hp * skph + rk[:, None] * skpn + rd[None, :] * skpd, mask=km[:, None], other=0.0
+        )
+        v = tl.load(
+            VP + b * svpb + hp * svph + rk[:, None] * svpn + rd[None, :] * svpd, mask=km[:, None], other=0.0
+        )
+        add = tl.load(MASK + b * smb + rk * smp, mask=km, other=-3.0e38).to(tl.float32)
+        if PDL:
+            _gdc()
+        half = D // 2
+        rot = (rd + half) % D
+        sign = tl.where(rd < half, -1.0, 1.0)
+        cs_off = b * scb + rq[:, None] * scn + (rd % half)[None, :] * scd
+        qm = rq[:, None] < NQ
+        cos = tl.load(COS + cs_off, mask=qm, other=0.0)
+        sin = tl.load(SIN + cs_off, mask=qm, other=0.0)
+        q = _rope_rows(
+            Q + b * sqb + rq[:, None] * sqn + h * sqh, rd, rot, sqd, qm, cos, sin, sign, Q.dtype.element_ty
+        )
+        if j < NB:
+            s = _dot(q, tl.trans(k), PREC) * scale + add[None, :]
+            m_i = tl.max(s, 1)
+            p = tl.exp(s - m_i[:, None])
+            l_i = tl.sum(p, 1)
+            acc = _dot(p.to(v.dtype), v, PREC)
+        else:
+            hs = h // GS
+            ka = _rope_rows(
+                KS + b * sksb + rq[:, None] * sksn + hs * sksh, rd, rot, sksd, qm, cos, sin, sign,
+                Q.dtype.element_ty,
+            )  # fmt: skip
+            va = tl.load(
+                VS + b * svsb + rq[:, None] * svsn + hs * svsh + rd[None, :] * svsd, mask=qm, other=0.0
+            )
+            sa = _dot(q, tl.trans(ka), PREC) * scale
+            sa = tl.where((rq[None, :] <= rq[:, None]) & (rq[None, :] < NQ), sa, -3.0e38)
+            m_i = tl.max(sa, 1)
+            pa = tl.exp(sa - m_i[:, None])
+            l_i = tl.sum(pa, 1)
+            acc = _dot(pa.to(va.dtype), va, PREC)
+        SK: tl.constexpr = NB + JOINT
+        slot: tl.constexpr = BQ * D + 2 * BQ
+        base = WS + (pid * SK + j) * slot
+        off = rq[:, None] * D + rd[None, :]
+        tl.store(base + off, acc)
+        tl.store(base + BQ * D + rq, m_i)
+        tl.store(base + BQ * D + BQ + rq, l_i)
+        tl.debug_barrier()  # every thread's partial written before the count says so
+        done = tl.atomic_add(CNT + pid, 1, sem="acq_rel", scope="gpu")
+        if done == SK - 1:
+            m = tl.full((BQ,), -3.0e38, tl.float32)
+            tot = tl.zeros((BQ,), tl.float32)
+            o = tl.zeros((BQ, D), tl.float32)
+            for i in tl.static_range(SK):
+                part = WS + (pid * SK + i) * slot
+                mp = tl.load(part + BQ * D + rq, cache_modifier=".cg")
+                m_new = tl.maximum(m, mp)
+                a, ap = tl.exp(m - m_new), tl.exp(mp - m_new)
+                tot = tot * a + tl.load(part + BQ * D + BQ + rq, cache_modifier=".cg") * ap
+                o = o * a[:, None] + tl.load(part + off, cache_modifier=".cg") * ap[:, None]
+                m = m_new
+            tl.atomic_xchg(CNT + pid, 0)
+            out = o / tot[:, None]
+            tl.store(
+                OUT + b * sob + rq[:, None] * son + h * D + rd[None, :], out.to(OUT.dtype.element_ty),
+                mask=qm,
+            )  # fmt: skip
+
+    @triton.jit
     def _mm_kernel(
         X, W, Y, NW, R, M, N, K, sxm, sxk, swn, swk, sym, srm, UP, eps,
         BM: tl.constexpr, BN: tl.constexpr, BK: tl.constexpr, GATED: tl.constexpr, NORM: tl.constexpr,
-        RES: tl.constexpr, PREC: tl.constexpr, SWAP: tl.constexpr,
+        RES: tl.constexpr, PREC: tl.constexpr, SWAP: tl.constexpr, PDL: tl.constexpr,
     ):  # fmt: skip
         """Y[:, cols] = X @ W[cols].T for one block of BN columns (and BM rows). GATED: W's rows
         ``UP + cols`` are the up projection and Y = silu(X @ W[cols].T) * (X @ W[UP + cols].T).
@@ -225,6 +353,8 @@ if triton is not None:
         W.T), the rows' sums of squares gathered as their blocks stream by. RES: Y += R. SWAP:
         computed as (W @ X.T).T, the weight rows as the MMA's long side (Hopper's warpgroup MMA
         wants 64 of them; the 16-32 activation rows are the short side), as cuBLAS does here."""
+        if PDL:
+            _gdc()
         pn = tl.program_id(0)
         pm = tl.program_id(1)
         rm = pm * BM + tl.arange(0, BM)
@@ -267,33 +397,107 @@ if triton is not None:
         if SWAP:
             acc = tl.trans(acc)
             acc2 = tl.trans(acc2)
-        if NORM:
-            rstd = 1.0 / tl.sqrt(ss / K + eps)
-            acc = acc * rstd[:, None]
-            acc2 = acc2 * rstd[:, None]
-        if GATED:
-            g = acc.to(dt).to(tl.float32)  # the reference rounds gate and up first
-            acc = g / (1.0 + tl.exp(-g)) * acc2.to(dt).to(tl.float32)
-        om = mm[:, None] & nm[None, :]
-        if RES:
-            r = tl.load(R + rm[:, None] * srm + rn[None, :], mask=om, other=0.0).to(tl.float32)
-            acc = acc.to(dt).to(tl.float32) + r
-        tl.store(Y + rm[:, None] * sym + rn[None, :], acc.to(dt), mask=om)
+        _mm_finish(acc, acc2, ss, Y, R, rm, rn, mm, nm, sym, srm, K, eps, GATED, NORM, RES)
 
-    # (BM, BN, BK, warps, stages, swap), or None for PyTorch (cuBLAS and separate elementwise
-    # kernels): timed once per (rows, N, K, gated, norm) on the device; the interpreter (CPU tests)
-    # runs the first and, in the tests, every one
-    MM_CONFIGS: list[tuple[int, int, int, int, int, bool] | None] = [
+    @triton.jit
+    def _mm_split_kernel(
+        X, W, Y, NW, R, WS, CNT, M, N, K, sxm, sxk, swn, swk, sym, srm, UP, eps, slot,
+        BM: tl.constexpr, BN: tl.constexpr, KS: tl.constexpr, S: tl.constexpr, GATED: tl.constexpr,
+        NORM: tl.constexpr, RES: tl.constexpr, PREC: tl.constexpr, SWAP: tl.constexpr, PDL: tl.constexpr,
+    ):  # fmt: skip
+        """``_mm_kernel`` split over K: program (n, s, m) multiplies one KS-wide slice of K as a
+        single tile, so that S times as many programs stream the weights (at 32 rows a product has
+        too few column blocks to keep the card's memory busy). Its weight tile is loaded before the
+        PDL wait: weights are constant, so those loads overlap the previous kernel. With S > 1 each
+        program leaves its float32 partial (and its rows' partial sums of squares) in slot
+        ``(block, s)`` of the workspace WS and counts itself in CNT[block]; the block's last program
+        adds the S partials in slice order (the result does not depend on which finished last), runs
+        the epilogue and resets the count for the next launch."""
+        pn = tl.program_id(0)
+        ps = tl.program_id(1)
+        pm = tl.program_id(2)
+        rn = pn * BN + tl.arange(0, BN)
+        kk = ps * KS + tl.arange(0, KS)
+        nm = rn < N
+        km = kk < K
+        wm = nm[:, None] & km[None, :]
+        w = tl.load(W + rn[:, None] * swn + kk[None, :] * swk, mask=wm, other=0.0)
+        u = w
+        if GATED:
+            u = tl.load(W + (UP + rn[:, None]) * swn + kk[None, :] * swk, mask=wm, other=0.0)
+        if PDL:
+            _gdc()
+        rm = pm * BM + tl.arange(0, BM)
+        mm = rm < M
+        dt = Y.dtype.element_ty
+        x = tl.load(X + rm[:, None] * sxm + kk[None, :] * sxk, mask=mm[:, None] & km[None, :], other=0.0)
+        ss = tl.zeros((BM,), tl.float32)
+        if NORM:
+            xf = x.to(tl.float32)
+            ss = tl.sum(xf * xf, 1)
+            nw = tl.load(NW + kk, mask=km, other=0.0).to(tl.float32)
+            x = (xf * nw[None, :]).to(dt)
+        if SWAP:
+            acc = tl.trans(_dot(w, tl.trans(x), PREC))
+        else:
+            acc = _dot(x, tl.trans(w), PREC)
+        acc2 = acc
+        if GATED:
+            if SWAP:
+                acc2 = tl.trans(_dot(u, tl.trans(x), PREC))
+            else:
+                acc2 = _dot(x, tl.trans(u), PREC)
+        if S == 1:
+            _mm_finish(acc, acc2, ss, Y, R, rm, rn, mm, nm, sym, srm, K, eps, GATED, NORM, RES)
+        else:
+            blk = pm * tl.num_programs(0) + pn
+            ro = tl.arange(0, BM)
+            off = ro[:, None] * BN + tl.arange(0, BN)[None, :]
+            base = WS + (blk * S + ps) * slot
+            tl.store(base + off, acc)
+            if GATED:
+                tl.store(base + BM * BN + off, acc2)
+            if NORM:
+                tl.store(base + 2 * BM * BN + ro, ss)
+            tl.debug_barrier()  # every thread's partial written before the count says so
+            done = tl.atomic_add(CNT + blk, 1, sem="acq_rel", scope="gpu")
+            if done == S - 1:
+                acc = tl.zeros((BM, BN), tl.float32)
+                acc2 = tl.zeros((BM, BN), tl.float32)
+                ss = tl.zeros((BM,), tl.float32)
+                for i in tl.static_range(S):
+                    part = WS + (blk * S + i) * slot
+                    acc += tl.load(part + off, cache_modifier=".cg")
+                    if GATED:
+                        acc2 += tl.load(part + BM * BN + off, cache_modifier=".cg")
+                    if NORM:
+                        ss += tl.load(part + 2 * BM * BN + ro, cache_modifier=".cg")
+                tl.atomic_xchg(CNT + blk, 0)
+                _mm_finish(acc, acc2, ss, Y, R, rm, rn, mm, nm, sym, srm, K, eps, GATED, NORM, RES)
+
+    # Looped (BM, BN, BK, warps, stages, swap); split-K ("split", BN, KS, warps, swap); or None for
+    # PyTorch (cuBLAS and separate elementwise kernels): timed once per (rows, N, K, gated, norm) on
+    # the device; the interpreter (CPU tests) runs the first and, in the tests, every one
+    MM_CONFIGS: list[MMConfig] = [
         (32, 64, 128, 4, 3, True), (32, 16, 128, 4, 4, False), (16, 32, 128, 4, 4, False),
         (16, 64, 128, 4, 4, False), (32, 32, 128, 4, 4, False), (16, 16, 256, 4, 3, False),
         (16, 32, 256, 4, 3, False), (32, 64, 64, 4, 3, False), (32, 16, 256, 4, 3, False),
         (32, 64, 64, 4, 4, True), (16, 64, 128, 4, 3, True), (32, 128, 64, 4, 3, True), (32, 64, 256, 4, 2, True),
         (32, 32, 128, 4, 3, True), None,
+    ] + [
+        ("split", bn, ks, 4 if bn * ks <= 8192 else 8, swap)
+        for swap, bns in ((False, (16, 32, 64)), (True, (64, 128)))
+        for bn in bns
+        for ks in (64, 128, 256)
     ]  # fmt: skip
-    _MM_TUNED: dict[tuple[int, ...], tuple[int, int, int, int, int, bool] | None] = {}
-    # (BK, warps, stages); 256 keys: the whole prefix of a G0Tiny chunk in one block
-    ATTN_CONFIGS = [(64, 4, 2), (256, 4, 1), (256, 8, 1), (128, 4, 2), (32, 4, 3), (128, 8, 2)]
-    _ATTN_TUNED: dict[tuple[int, ...], tuple[int, int, int]] = {}
+    _MM_TUNED: dict[tuple[int, ...], MMConfig] = {}
+    # One program per head (BK, warps, stages; 256 keys: the whole prefix of a G0Tiny chunk in one
+    # block) or split over key blocks ("split", BK, warps)
+    ATTN_CONFIGS: list[AttnConfig] = [
+        (64, 4, 2), (256, 4, 1), (256, 8, 1), (128, 4, 2), (32, 4, 3), (128, 8, 2),
+        ("split", 64, 4), ("split", 32, 4), ("split", 128, 4), ("split", 128, 8), ("split", 16, 4),
+    ]  # fmt: skip
+    _ATTN_TUNED: dict[tuple[int, ...], AttnConfig] = {}
 
 
 def _block_q(n: int) -> int:
@@ -323,19 +527,35 @@ def _attn_launch(
 
 def _attn_run(
     q: Tensor, k_pre: Tensor, v_pre: Tensor, mask: Tensor, cos: Tensor, sin: Tensor,
-    k_suf: Tensor | None, v_suf: Tensor | None, o: Tensor, cfg: tuple[int, int, int],
+    k_suf: Tensor | None, v_suf: Tensor | None, o: Tensor, cfg: AttnConfig,
 ) -> None:  # fmt: skip
     b, n, h, d = q.shape
     joint = k_suf is not None and v_suf is not None
     ks = k_suf if k_suf is not None and joint else q
     vs = v_suf if v_suf is not None and joint else q
-    bk, warps, stages = cfg
-    _attn_kernel[(b * h,)](
-        q, k_pre, v_pre, ks, vs, mask, cos, sin, o,
+    args = (
         *q.stride(), *k_pre.stride(), *v_pre.stride(), *ks.stride(), *vs.stride(), *mask.stride(),
         *cos.stride(), *o.stride()[:2], n, k_pre.shape[2], 1.0 / d**0.5,
-        H=h, GP=h // k_pre.shape[1], GS=h // ks.shape[2], D=d, BQ=_block_q(n), BK=bk, JOINT=joint,
-        PREC=_precision(q), num_warps=warps, num_stages=stages,
+    )  # fmt: skip
+    pdl = _pdl(q)
+    flags = dict(
+        H=h, GP=h // k_pre.shape[1], GS=h // ks.shape[2], D=d, BQ=_block_q(n), JOINT=joint,
+        PREC=_precision(q), PDL=pdl,
+    )  # fmt: skip
+    if cfg[0] == "split":
+        _, bk, warps = cfg
+        nb = triton.cdiv(k_pre.shape[2], bk)
+        grid = (b * h, nb + joint)
+        ws, cnt = _split_buffers(q.device, b * h * (nb + joint) * (_block_q(n) * (d + 2)), b * h)
+        _attn_split_kernel[grid](
+            q, k_pre, v_pre, ks, vs, mask, cos, sin, o, ws, cnt, *args, BK=bk, NB=nb, **flags,
+            num_warps=warps, num_stages=1, launch_pdl=pdl,
+        )  # fmt: skip
+        return
+    bk, warps, stages = cfg
+    _attn_kernel[(b * h,)](
+        q, k_pre, v_pre, ks, vs, mask, cos, sin, o, *args, BK=bk, **flags, num_warps=warps,
+        num_stages=stages, launch_pdl=pdl,
     )  # fmt: skip
 
 
@@ -414,22 +634,78 @@ def _precision(x: Tensor) -> str:
     return "upcast" if INTERPRET else "ieee" if x.dtype == torch.float32 else "tf32"
 
 
+def _pdl(x: Tensor) -> bool:
+    """Whether this launch uses programmatic dependent launch (``PDL`` and a Hopper or later card)."""
+    if not PDL or INTERPRET or x.device.type != "cuda":
+        return False
+    if x.device not in _CAPABILITY:
+        _CAPABILITY[x.device] = torch.cuda.get_device_capability(x.device)[0]
+    return _CAPABILITY[x.device] >= 9
+
+
+_CAPABILITY: dict[torch.device, int] = {}
+
+
+def _rows_block(m: int) -> int:
+    return min(64, max(16, triton.next_power_of_2(m)))
+
+
+def _split_buffers(device: torch.device, floats: int, blocks: int) -> tuple[Tensor, Tensor]:
+    """The split-K kernel's float32 workspace and per-block counts (zero between launches) on
+    ``device``: allocated once at a fixed size and never moved, since CUDA graphs keep their
+    addresses. Launches on one device share them, so split-K products run on one stream at a time
+    (as the engine runs them). A launch needing more raises (the tuner then skips that tiling)."""
+    if device not in _SPLIT:
+        _SPLIT[device] = (
+            torch.empty(_SPLIT_FLOATS, dtype=torch.float32, device=device),
+            torch.zeros(_SPLIT_BLOCKS, dtype=torch.int32, device=device),
+        )
+    if floats > _SPLIT_FLOATS or blocks > _SPLIT_BLOCKS:
+        raise ValueError(f"split-K launch needs {floats} floats and {blocks} counts, over the workspace")
+    return _SPLIT[device]
+
+
+_SPLIT: dict[torch.device, tuple[Tensor, Tensor]] = {}
+_SPLIT_FLOATS, _SPLIT_BLOCKS = 4 * 2**20, 4096  # 16 MB and 16 KB per device
+
+
 def _mm_run(
     x: Tensor, w: Tensor, y: Tensor, n: int, gated: bool, norm: Tensor | None, eps: float,
-    res: Tensor | None, cfg: tuple[int, int, int, int, int, bool] | None,
+    res: Tensor | None, cfg: MMConfig,
 ) -> None:  # fmt: skip
     if cfg is None:
         y.copy_(linear_reference(x, w, gated, norm, eps, res))
         return
     m, k = x.shape
+    pdl = _pdl(x)
+    common = (
+        m, n, k, *x.stride(), *w.stride(), y.stride(0), res.stride(0) if res is not None else 0,
+        n if gated else 0, eps,
+    )  # fmt: skip
+    flags = dict(GATED=gated, NORM=norm is not None, RES=res is not None, PREC=_precision(x), PDL=pdl)
+    nw, r = norm if norm is not None else x, res if res is not None else y
+    if cfg[0] == "split":
+        _, bn, ks, warps, swap = cfg
+        bm, s = _rows_block(m), triton.cdiv(k, ks)
+        grid = (triton.cdiv(n, bn), s, triton.cdiv(m, bm))
+        slot = 2 * bm * bn + bm
+        ws, cnt = _split_buffers(x.device, grid[0] * grid[2] * s * slot, grid[0] * grid[2])
+        _mm_split_kernel[grid](
+            x, w, y, nw, r, ws, cnt, *common, slot, BM=bm, BN=bn, KS=ks, S=s, SWAP=swap, **flags,
+            num_warps=warps, num_stages=1, launch_pdl=pdl,
+        )  # fmt: skip
+        return
     bm, bn, bk, warps, stages, swap = cfg
     grid = (triton.cdiv(n, bn), triton.cdiv(m, bm))
     _mm_kernel[grid](
-        x, w, y, norm if norm is not None else x, res if res is not None else y, m, n, k, *x.stride(),
-        *w.stride(), y.stride(0), res.stride(0) if res is not None else 0, n if gated else 0, eps,
-        BM=bm, BN=bn, BK=bk, GATED=gated, NORM=norm is not None, RES=res is not None, PREC=_precision(x),
-        SWAP=swap, num_warps=warps, num_stages=stages,
+        x, w, y, nw, r, *common, BM=bm, BN=bn, BK=bk, SWAP=swap, **flags, num_warps=warps,
+        num_stages=stages, launch_pdl=pdl,
     )  # fmt: skip
+
+
+def _fits(cfg: MMConfig, gated: bool) -> bool:
+    """A split-K tile is held whole (no K loop): at most 32K weight elements (64 KB in bfloat16)."""
+    return cfg is None or cfg[0] != "split" or cfg[1] * cfg[2] * (1 + gated) <= 32768
 
 
 def _mm_launch(
@@ -445,7 +721,8 @@ def _mm_launch(
             r2 = r2.contiguous()
     y = torch.empty(x2.shape[0], n, dtype=x.dtype, device=x.device)
     key = (x2.shape[0], n, k, int(gated), int(norm is not None), x.dtype.itemsize)
-    cfg = _tuned(_MM_TUNED, key, MM_CONFIGS, x2, lambda c: _mm_run(x2, w, y, n, gated, norm, eps, None, c))
+    configs = [c for c in MM_CONFIGS if _fits(c, gated)]
+    cfg = _tuned(_MM_TUNED, key, configs, x2, lambda c: _mm_run(x2, w, y, n, gated, norm, eps, None, c))
     _mm_run(x2, w, y, n, gated, norm, eps, r2, cfg)
     return y.view(*lead, n)
 

@@ -393,6 +393,7 @@ class SmolVLAEngine:
         self.refresh()
         self.graph: Any = None
         self._bufs: dict[str, Tensor] | None = None
+        self._staged_text: str | None = None  # the instruction whose ids the device buffers hold
         self.gen = torch.Generator(device=self.device).manual_seed(0)
 
     @property
@@ -750,6 +751,7 @@ class SmolVLAEngine:
             "h_out": host((1, self.horizon, self.action_aff.raw_dim), dtype=torch.float32),
         }  # fmt: skip
         self._bufs_key = (tuple(shapes), hwc)
+        self._staged_text = None
         self._hwc = hwc
         self.graph = None
 
@@ -775,16 +777,19 @@ class SmolVLAEngine:
         self._ensure_buffers(images)
         b = self._bufs
         assert b is not None
-        hi = b["h_img"].numpy()
         for i, cam in enumerate(self.cams):  # each camera's upload overlaps the next one's host copy
-            hi[0, i] = images[cam.name]
+            # torch's copy (threaded for a frame this size) into pinned memory, then up
+            b["h_img"][0, i].copy_(torch.from_numpy(np.ascontiguousarray(images[cam.name])))
             b["img"][0, i].copy_(b["h_img"][0, i], non_blocking=True)
-        ids, n = self.tokens(instruction)
-        b["h_ids"][0] = torch.tensor(ids)
-        b["h_tmask"][0] = torch.arange(self.text_len) < n
+        if instruction != self._staged_text:  # the device buffers already hold the last one's ids
+            ids, n = self.tokens(instruction)
+            b["h_ids"][0] = torch.tensor(ids)
+            b["h_tmask"][0] = torch.arange(self.text_len) < n
+            for k in ("ids", "tmask"):
+                b[k].copy_(b["h_" + k], non_blocking=True)
+            self._staged_text = instruction
         b["h_state"].numpy()[0] = np.asarray(state, dtype=np.float32).reshape(-1)[: self.state_aff.raw_dim]
-        for k in ("ids", "tmask", "state"):
-            b[k].copy_(b["h_" + k], non_blocking=True)
+        b["state"].copy_(b["h_state"], non_blocking=True)
         if noise is not None:
             b["noise"].copy_(noise.reshape(b["noise"].shape), non_blocking=True)
         else:

@@ -52,8 +52,9 @@ for dt in (torch.float32, torch.bfloat16):
                 err = ((got.float() - ref.float()).abs().max() / ref.float().abs().max()).item()
                 out.append({"op": "linear", "dtype": str(dt), "shape": [m, k, n], "gated": gated,
                             "norm": norm is not None, "err": err})
-x, w, nw = torch.randn(32, 100), torch.randn(80, 100), torch.rand(100) + 0.5
-for cfg in K.MM_CONFIGS:  # every tile shape the device may choose, both orientations
+# every tile shape the device may choose, both orientations; K = 300 splits into 2-5 slices
+x, w, nw = torch.randn(32, 300), torch.randn(80, 300), torch.rand(300) + 0.5
+for cfg in K.MM_CONFIGS:
     for gated, norm, res in ((True, nw, None), (False, None, torch.randn(32, 80))):
         n = 40 if gated else 80
         y = torch.empty(32, n)
@@ -61,6 +62,25 @@ for cfg in K.MM_CONFIGS:  # every tile shape the device may choose, both orienta
         ref = K.linear_reference(x, w, gated, norm, 1e-6, res)
         err = ((y - ref).abs().max() / ref.abs().max()).item()
         out.append({"op": "linear", "dtype": "torch.float32", "config": str(cfg), "gated": gated, "err": err})
+# every attention choice (split over key blocks among them), a fully masked key block included
+b, n, h, kvh, d, p = 1, 32, 6, 2, 32, 104
+qkv = torch.randn(b, n, (h + 2 * kvh) * d)
+q, ks, vs = (t.unflatten(-1, (-1, d)) for t in qkv.split([h * d, kvh * d, kvh * d], -1))
+kp, vp = torch.randn(b, kvh, p, d), torch.randn(b, kvh, p, d)
+valid = torch.rand(b, p) > 0.3
+valid[:, 0], valid[:, 32:64] = True, False
+mask = torch.zeros(b, p).masked_fill(~valid, torch.finfo(torch.float32).min)
+ang = torch.rand(b, n, d // 2) * 6
+for cfg in K.ATTN_CONFIGS:
+    for joint in (True, False):
+        args = (q, kp, vp, mask, ang.cos(), ang.sin(), ks if joint else None, vs if joint else None)
+        o = torch.empty(b, n, h * d)
+        K._attn_run(*args, o, cfg)
+        ref = K.attention_reference(*args)
+        err = ((o - ref).abs().max() / ref.abs().max()).item()
+        out.append({"op": "attention", "dtype": "torch.float32", "config": str(cfg), "joint": joint, "err": err})
+# the split kernels leave every count at zero for the next launch
+out.append({"op": "counts", "dtype": "torch.float32", "err": float(K._SPLIT[torch.device("cpu")][1].abs().sum())})
 print("RESULT " + json.dumps(out))
 """
 
@@ -77,7 +97,7 @@ def interpreted(code: str, *args: str) -> str:
 def test_triton_kernels_match_their_reference_when_interpreted() -> None:
     line = next(x for x in interpreted(KERNEL_CHECKS).splitlines() if x.startswith("RESULT "))
     rows = json.loads(line.removeprefix("RESULT "))
-    assert len(rows) == 2 * (3 * 2 + 3 * 4) + 2 * len(K.MM_CONFIGS)
+    assert len(rows) == 2 * (3 * 2 + 3 * 4) + 2 * len(K.MM_CONFIGS) + 2 * len(K.ATTN_CONFIGS) + 1
     for r in rows:
         # float32: to rounding. bfloat16: loose, since the interpreter truncates where the GPU rounds
         # to nearest (about half of all float32 -> bfloat16 casts land one ulp low): it checks the
@@ -110,7 +130,11 @@ from pathlib import Path
 import numpy as np, torch
 sys.path.insert(0, "bench")
 import g0tiny_common as C
+from plug_vla.accel import kernels as K
 from plug_vla.accel.smolvla import SmolVLAEngine
+if sys.argv[2] == "split":  # what the interpreter runs is each list's first choice: split-K first
+    K.MM_CONFIGS.insert(0, ("split", 32, 32, 4, False))
+    K.ATTN_CONFIGS.insert(0, ("split", 32, 4))
 work = Path(tempfile.mkdtemp(dir=sys.argv[1]))
 cfg = C.tiny_cfg(work / "vlm")
 lcfg, lr = C.build_lerobot(cfg, 32)
@@ -121,14 +145,20 @@ ref = SmolVLAEngine(ours, dtype=torch.float32)
 fast = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton")
 a = ref.predict(C.engine_images(ref, x), x["state"], x["task"], noise=noise)
 b = fast.predict(C.engine_images(fast, x), x["state"], x["task"], noise=noise)
-print("RESULT", float(np.abs(a - b).max()), float(np.abs(a).max()))
+left = sum(int(cnt.abs().sum()) for _, cnt in K._SPLIT.values())  # every count back at zero
+print("RESULT", float(np.abs(a - b).max()), float(np.abs(a).max()), left, len(K._SPLIT))
 """
 
 
 @pytest.mark.skipif(K.triton is None, reason="triton not installed")
-def test_engine_chunk_through_the_interpreted_kernels(tmp_path: Path) -> None:
+@pytest.mark.parametrize("first", ["looped", "split"])
+def test_engine_chunk_through_the_interpreted_kernels(tmp_path: Path, first: str) -> None:
     """The bench's tiny G0Tiny (2 joint + 2 cross expert layers, 32-step chunk, 10 steps): the
-    engine with ``expert_kernels="triton"`` running the Triton code gives the default engine's chunk."""
-    line = next(x for x in interpreted(ENGINE_CHECK, str(tmp_path)).splitlines() if x.startswith("RESULT"))
-    diff, scale = map(float, line.split()[1:])
+    engine with ``expert_kernels="triton"`` running the Triton code gives the default engine's chunk,
+    through the one-block kernels or the split-K ones (every product and attention split, ~1,000
+    launches sharing the counts, all back at zero after the chunk)."""
+    out = interpreted(ENGINE_CHECK, str(tmp_path), first)
+    line = next(x for x in out.splitlines() if x.startswith("RESULT"))
+    diff, scale, left, used = map(float, line.split()[1:])
     assert scale > 0.1 and diff < 1e-5 * scale, (diff, scale)
+    assert left == 0 and used == (first == "split")

@@ -147,6 +147,13 @@ def test_imported_policy_predicts_lerobots_chunks(lerobot_policy: dict[str, Any]
         np.testing.assert_allclose(
             engine.predict(hwc, s["state"][0].numpy(), task, noise=s["noise"].clone()), fast
         )
+    # the same staged buffers (HWC, last holding tasks[1]'s ids) with the first instruction again
+    again = engine.predict(hwc, s["state"][0].numpy(), tasks[0], noise=s["noise"].clone())
+    first = ours.predict_action(
+        {**raw, "observation.state": s["state"][0].numpy()}, tasks[0], noise=s["noise"].clone()
+    )
+    np.testing.assert_allclose(again, first, rtol=0, atol=TOL)
+    assert np.abs(again - fast).max() > 1e-4  # the instruction changed the chunk
     other = engine.predict(cams, s["state"][0].numpy(), task)  # fresh noise: a different chunk
     assert np.abs(other - fast).max() > 1e-3
 
