@@ -313,44 +313,32 @@ def main() -> int:
 
 
 def host_split(engine: Any, n: int = 50) -> dict[str, float]:
-    """Where a graphed call's host time goes (medians, ms): staging the inputs (host copies and
-    uploads), launching the graph, then the actions' copy back and the wait for the GPU."""
-    x = C.host_inputs(1, engine.size[0])[0]
-    imgs = C.engine_images(engine, x)
-    st, la, wa = [], [], []
-    for _ in range(n):
+    """Where a graphed call's host time goes (medians, ms), step by step as ``predict`` runs: the
+    frames into pinned memory and up, the vision graph's launch, the instruction (cycling through
+    four, so re-staged), state and noise staged while vision runs, the rest's launch, then the
+    actions' copy back and the wait for the GPU."""
+    xs = C.host_inputs(4, engine.size[0])
+    names = ("frames", "launch_vision", "stage_rest", "launch_rest", "wait")
+    parts: dict[str, list[float]] = {k: [] for k in names}
+    for i in range(n):
+        x = xs[i % 4]
+        imgs = C.engine_images(engine, x)
         C.sync()
-        t0 = time.perf_counter()
-        engine.stage(imgs, x["state"], x["task"])
-        t1 = time.perf_counter()
-        engine.graph.replay()
-        t2 = time.perf_counter()
+        t = [time.perf_counter()]
+        engine.stage_frames(imgs)
+        t.append(time.perf_counter())
+        engine.graph.vision.replay()
+        t.append(time.perf_counter())
+        engine.stage_rest(x["state"], x["task"])
+        t.append(time.perf_counter())
+        engine.graph.rest.replay()
+        t.append(time.perf_counter())
         engine._bufs["h_out"].copy_(engine._bufs["out"], non_blocking=True)
         C.sync()
-        t3 = time.perf_counter()
-        st.append((t1 - t0) * 1e3), la.append((t2 - t1) * 1e3), wa.append((t3 - t2) * 1e3)
-    # the staging's own parts (the engine's buffers, as ``stage`` fills them): frames into pinned
-    # memory, their uploads enqueued, then the instruction (cycling, so re-staged), state and noise
-    b, parts = engine._bufs, {"copy": [], "upload": [], "rest": []}
-    xs = C.host_inputs(4, engine.size[0])
-    for i in range(n):
-        C.sync()
-        t0 = time.perf_counter()
-        for j, cam in enumerate(engine.cams):
-            b["h_img"][0, j].copy_(torch.from_numpy(imgs[cam.name]))
-        t1 = time.perf_counter()
-        for j in range(len(engine.cams)):
-            b["img"][0, j].copy_(b["h_img"][0, j], non_blocking=True)
-        t2 = time.perf_counter()
-        C.sync()
-        t3 = time.perf_counter()
-        engine.stage(C.engine_images(engine, xs[i % 4]), xs[i % 4]["state"], xs[i % 4]["task"])
-        t4 = time.perf_counter()
-        parts["copy"].append((t1 - t0) * 1e3), parts["upload"].append((t2 - t1) * 1e3)
-        parts["rest"].append((t4 - t3) * 1e3)
-    return {"host_stage_ms": C.pct(st, 0.5), "host_launch_ms": C.pct(la, 0.5), "host_wait_ms": C.pct(wa, 0.5),
-            "host_frames_copy_ms": C.pct(parts["copy"], 0.5), "host_frames_upload_ms": C.pct(parts["upload"], 0.5),
-            "host_stage_cycling_ms": C.pct(parts["rest"], 0.5)}  # fmt: skip
+        t.append(time.perf_counter())
+        for k, a, b in zip(names, t, t[1:], strict=True):
+            parts[k].append((b - a) * 1e3)
+    return {f"host_{k}_ms": C.pct(v, 0.5) for k, v in parts.items()}
 
 
 def graph_split(graphs: tuple[Any, Any, Any], n: int) -> dict[str, float]:

@@ -514,13 +514,13 @@ def _attn_launch(
     o = torch.empty(b, n, h * d, dtype=q.dtype, device=q.device)
     joint = k_suf is not None and v_suf is not None
     key = (b, n, h, d, k_pre.shape[1], k_pre.shape[2], int(joint), q.dtype.itemsize)
-    cfg = _tuned(
-        _ATTN_TUNED,
-        key,
-        ATTN_CONFIGS,
-        q,
-        lambda c: _attn_run(q, k_pre, v_pre, mask, cos, sin, k_suf, v_suf, o, c),
-    )
+
+    def bench(copies: int) -> Callable[[AttnConfig, int], None]:
+        kv = [(k_pre, v_pre)] + [(k_pre.clone(), v_pre.clone()) for _ in range(copies - 1)]
+        return lambda c, i: _attn_run(q, *kv[i], mask, cos, sin, k_suf, v_suf, o, c)
+
+    nbytes = 2 * k_pre.numel() * k_pre.element_size()
+    cfg = _tuned(_ATTN_TUNED, key, ATTN_CONFIGS, q, bench, nbytes)
     _attn_run(q, k_pre, v_pre, mask, cos, sin, k_suf, v_suf, o, cfg)
     return o
 
@@ -559,11 +559,15 @@ def _attn_run(
     )  # fmt: skip
 
 
-def _tuned(cache: dict, key: tuple, configs: list, x: Tensor, run: Callable[[Any], None]) -> Any:
+def _tuned(
+    cache: dict, key: tuple, configs: list, x: Tensor, bench: Callable[[int], Callable[[Any, int], None]],
+    nbytes: int,
+) -> Any:  # fmt: skip
     """The fastest of ``configs`` for ``key``, chosen once on first use (outside CUDA graph capture;
-    the interpreter and the CPU take the first). Each candidate is timed as launches replayed from a
-    CUDA graph, as the chunk runs them (a launch from Python costs more than these kernels take),
-    with the L2 cache cold (``_graph_time``)."""
+    the interpreter and the CPU take the first). ``bench(copies)`` returns ``run(cfg, i)``: one launch
+    reading the i-th of ``copies`` copies of the operands that stay put across the chunk's calls
+    (weights, prefix K/V: ``nbytes`` each); each candidate is timed as the chunk runs it
+    (``_graph_time``)."""
     if key in cache:
         return cache[key]
     if INTERPRET or x.device.type != "cuda":
@@ -572,10 +576,12 @@ def _tuned(cache: dict, key: tuple, configs: list, x: Tensor, run: Callable[[Any
         raise RuntimeError(
             "plug_vla.accel.kernels: shape first seen during CUDA graph capture; run once before"
         )
+    copies = min(128, max(2, -(-_COLD_BYTES // max(nbytes, 1))))
+    run = bench(copies)
     best, best_t, err = configs[0], float("inf"), None
     for cfg in configs:
         try:
-            t = _graph_time(lambda c=cfg: run(c))
+            t = _graph_time(lambda i, c=cfg: run(c, i), copies)
         except Exception as e:  # noqa: BLE001 - a config the card cannot run (shared memory) is skipped
             err = e
             continue
@@ -591,41 +597,35 @@ def _tuned(cache: dict, key: tuple, configs: list, x: Tensor, run: Callable[[Any
 TIMINGS: dict[tuple, dict[str, float]] = {}  # key -> microseconds per launch of each config tried
 
 
-def _graph_time(fn: Callable[[], None], n: int = 20, reps: int = 5) -> float:
-    """Microseconds per call of ``fn`` with the L2 cache cold, as the chunk meets its weights (16
-    layers of other weights stream between two uses of one): a CUDA graph of ``n`` calls, each
-    after a write that evicts L2, less a graph of the writes alone (median of ``reps``)."""
-    flush = torch.empty(_FLUSH_BYTES, dtype=torch.uint8, device="cuda")
+def _graph_time(fn: Callable[[int], None], copies: int, reps: int = 5) -> float:
+    """Microseconds per launch of ``fn`` as the chunk meets it: launches back to back in a CUDA graph
+    (with PDL, each one's start overlapping the previous one's end), launch i reading operand copy
+    ``i % copies``; the copies together exceed L2 twice over, so each launch finds its weights cold,
+    as the chunk does after the other layers' weights streamed through (median of ``reps``)."""
+    n = max(20, copies)
     s = torch.cuda.Stream()
     s.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(s):
-        fn()  # compile and warm outside the capture
+        for i in range(min(copies, 2)):
+            fn(i)  # compile and warm outside the capture
     torch.cuda.current_stream().wait_stream(s)
-    graphs = []
-    for with_fn in (True, False):
-        g = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(g):
-            for _ in range(n):
-                flush.zero_()
-                if with_fn:
-                    fn()
-        g.replay()
-        graphs.append(g)
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        for i in range(n):
+            fn(i % copies)
+    g.replay()
     times = []
     for _ in range(reps):
-        per = []
-        for g in graphs:
-            a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            a.record()
-            g.replay()
-            b.record()
-            b.synchronize()
-            per.append(a.elapsed_time(b) * 1e3 / n)
-        times.append(per[0] - per[1])
+        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        a.record()
+        g.replay()
+        b.record()
+        b.synchronize()
+        times.append(a.elapsed_time(b) * 1e3 / n)
     return sorted(times)[reps // 2]
 
 
-_FLUSH_BYTES = 128 * 2**20  # more than any current GPU's L2 (50 MB on an H100)
+_COLD_BYTES = 100 * 2**20  # twice an H100's L2 (50 MB)
 
 
 def _precision(x: Tensor) -> str:
@@ -722,7 +722,12 @@ def _mm_launch(
     y = torch.empty(x2.shape[0], n, dtype=x.dtype, device=x.device)
     key = (x2.shape[0], n, k, int(gated), int(norm is not None), x.dtype.itemsize)
     configs = [c for c in MM_CONFIGS if _fits(c, gated)]
-    cfg = _tuned(_MM_TUNED, key, configs, x2, lambda c: _mm_run(x2, w, y, n, gated, norm, eps, None, c))
+
+    def bench(copies: int) -> Callable[[MMConfig, int], None]:
+        ws = [w] + [w.clone() for _ in range(copies - 1)]
+        return lambda c, i: _mm_run(x2, ws[i], y, n, gated, norm, eps, None, c)
+
+    cfg = _tuned(_MM_TUNED, key, configs, x2, bench, w.numel() * w.element_size())
     _mm_run(x2, w, y, n, gated, norm, eps, r2, cfg)
     return y.view(*lead, n)
 

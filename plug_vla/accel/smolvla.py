@@ -268,6 +268,19 @@ PARTS = ("vision", "llm", "expert", "suffix")  # what ``compile`` may name
 
 
 @dataclass
+class ChunkGraphs:
+    """A chunk as two CUDA graphs, the vision stage and the rest: ``predict`` replays vision as soon
+    as the frames are up and stages the instruction, state and noise while it runs."""
+
+    vision: Any  # torch.cuda.CUDAGraph
+    rest: Any
+
+    def replay(self) -> None:
+        self.vision.replay()
+        self.rest.replay()
+
+
+@dataclass
 class Affine:
     """Per-dim ``(x - shift) / scale`` of a plain vector (no rotation / relative transforms)."""
 
@@ -391,7 +404,7 @@ class SmolVLAEngine:
         self._functions(compile)
         self._pack_cache: dict[tuple[Any, ...], tuple[Any, Tensor]] = {}
         self.refresh()
-        self.graph: Any = None
+        self.graph: ChunkGraphs | None = None
         self._bufs: dict[str, Tensor] | None = None
         self._staged_text: str | None = None  # the instruction whose ids the device buffers hold
         self.gen = torch.Generator(device=self.device).manual_seed(0)
@@ -695,12 +708,13 @@ class SmolVLAEngine:
     # -- inference -----------------------------------------------------------------------------
     def chunk(
         self, images: Tensor, cam_mask: Tensor, ids: Tensor, text_mask: Tensor, state_raw: Tensor, noise: Tensor,
-        *, hwc: bool = False, stop: str | None = None,
+        *, hwc: bool = False, stop: str | None = None, feats: Tensor | None = None,
     ) -> Tensor:  # fmt: skip
         """Device tensors in, raw actions (B, H, raw action dim) float32 out. ``stop``: "vision" or
-        "prefix" ends early (for the per-stage timings)."""
+        "prefix" ends early (for the per-stage timings); ``feats``: the vision stage's output, given."""
         p, b = self.P, images.shape[0]
-        feats = self.vision(self.pixels(images, cam_mask, hwc), p, b)
+        if feats is None:
+            feats = self.vision(self.pixels(images, cam_mask, hwc), p, b)
         if stop == "vision":
             return feats
         st = self.state_aff
@@ -749,6 +763,7 @@ class SmolVLAEngine:
             "noise": torch.randn(1, self.horizon, self.a_dim, device=dev),
             "out": torch.zeros(1, self.horizon, self.action_aff.raw_dim, device=dev),
             "h_out": host((1, self.horizon, self.action_aff.raw_dim), dtype=torch.float32),
+            "feats": torch.zeros(1, len(self.cams) * self.tpc, self.P["conn"].shape[0], dtype=self.dtype, device=dev),
         }  # fmt: skip
         self._bufs_key = (tuple(shapes), hwc)
         self._staged_text = None
@@ -766,6 +781,40 @@ class SmolVLAEngine:
             b["out"].copy_(r)
         return r
 
+    def run_vision(self) -> None:
+        """The chunk's vision stage from the uploaded frames into ``feats`` (the first graph)."""
+        b = self._bufs
+        assert b is not None
+        b["feats"].copy_(
+            self.chunk(
+                b["img"],
+                b["cmask"],
+                b["ids"],
+                b["tmask"],
+                b["state"],
+                b["noise"],
+                hwc=self._hwc,
+                stop="vision",
+            )
+        )
+
+    def run_rest(self) -> None:
+        """The rest of the chunk from ``feats`` into ``out`` (the second graph)."""
+        b = self._bufs
+        assert b is not None
+        b["out"].copy_(
+            self.chunk(
+                b["img"],
+                b["cmask"],
+                b["ids"],
+                b["tmask"],
+                b["state"],
+                b["noise"],
+                hwc=self._hwc,
+                feats=b["feats"],
+            )
+        )
+
     def stage(
         self,
         images: Mapping[str, np.ndarray],
@@ -774,6 +823,11 @@ class SmolVLAEngine:
         noise: Tensor | None = None,
     ) -> None:
         """Host inputs -> the static device buffers (uint8 images, padded ids, raw state, noise)."""
+        self.stage_frames(images)
+        self.stage_rest(state, instruction, noise)
+
+    def stage_frames(self, images: Mapping[str, np.ndarray]) -> None:
+        """The frames into pinned memory and up: all the vision stage needs."""
         self._ensure_buffers(images)
         b = self._bufs
         assert b is not None
@@ -781,6 +835,11 @@ class SmolVLAEngine:
             # torch's copy (threaded for a frame this size) into pinned memory, then up
             b["h_img"][0, i].copy_(torch.from_numpy(np.ascontiguousarray(images[cam.name])))
             b["img"][0, i].copy_(b["h_img"][0, i], non_blocking=True)
+
+    def stage_rest(self, state: np.ndarray, instruction: str, noise: Tensor | None = None) -> None:
+        """The instruction's ids (unless unchanged), the raw state and the noise, up."""
+        b = self._bufs
+        assert b is not None
         if instruction != self._staged_text:  # the device buffers already hold the last one's ids
             ids, n = self.tokens(instruction)
             b["h_ids"][0] = torch.tensor(ids)
@@ -804,13 +863,17 @@ class SmolVLAEngine:
         noise: Tensor | None = None,
     ) -> np.ndarray:
         """Host uint8 images (camera name -> (H, W, 3) or (3, H, W)), raw state and instruction ->
-        host raw actions (H, raw action dim). Runs the CUDA graph when one was captured."""
-        self.stage(images, state, instruction, noise)
+        host raw actions (H, raw action dim). Runs the CUDA graphs when they were captured: vision's
+        first, then the rest of the inputs are staged while it runs, then the rest of the chunk."""
+        self.stage_frames(images)
         b = self._bufs
         assert b is not None
         if self.graph is not None:
-            self.graph.replay()
+            self.graph.vision.replay()
+            self.stage_rest(state, instruction, noise)
+            self.graph.rest.replay()
         else:
+            self.stage_rest(state, instruction, noise)
             self.run_static()
         b["h_out"].copy_(b["out"], non_blocking=True)
         if self.device.type == "cuda":
@@ -819,22 +882,31 @@ class SmolVLAEngine:
 
     @torch.no_grad()
     def capture(self, stop: str | None = None, warmup: int = 3) -> Any:
-        """Record one chunk (or its first stages) from the staged buffers as a CUDA graph. Call after
-        one ``stage``/``predict``; with ``stop=None`` the graph then serves ``predict``."""
+        """Record one chunk (or, with ``stop``, its first stages as one graph) from the staged buffers.
+        Call after one ``stage``/``predict``. ``stop=None`` records the chunk as ``ChunkGraphs``
+        (vision, then the rest), which then serve ``predict``."""
         if self._bufs is None:
             raise RuntimeError("stage one observation before capturing")
+        parts: list[Callable[[], Any]] = (
+            [self.run_vision, self.run_rest] if stop is None else [lambda: self.run_static(stop)]
+        )
         s = torch.cuda.Stream()
         s.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(s):
             for _ in range(warmup):
-                self.run_static(stop)
+                for part in parts:
+                    part()
         torch.cuda.current_stream().wait_stream(s)
-        g = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(g):
-            self.run_static(stop)
-        if stop is None:
-            self.graph = g
-        return g
+        graphs = []
+        for part in parts:
+            g = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(g):
+                part()
+            graphs.append(g)
+        if stop is not None:
+            return graphs[0]
+        self.graph = ChunkGraphs(*graphs)
+        return self.graph
 
     # -- training ------------------------------------------------------------------------------
     def loss(

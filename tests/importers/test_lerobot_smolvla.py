@@ -287,6 +287,31 @@ def test_engine_chunk_makes_no_host_copies(imported: Path) -> None:
     assert bad == [], bad
 
 
+def test_engine_two_part_chunk_computes_the_same_chunk(imported: Path) -> None:
+    """What ``capture`` records for ``predict`` is two parts, vision (from the uploaded frames into a
+    static buffer) and the rest (from it), with the instruction, state and noise staged between.
+    Replayed here by running the two parts directly (no CUDA graphs on the CPU): the same chunks as
+    the one-part path, instruction changes included."""
+    from types import SimpleNamespace
+
+    from plug_vla.accel.smolvla import ChunkGraphs, SmolVLAEngine
+    from plug_vla.policy import VLAPolicy
+
+    ours = VLAPolicy.from_dir(imported)
+    whole, parts = SmolVLAEngine(ours, dtype=torch.float32), SmolVLAEngine(ours, dtype=torch.float32)
+    for i, task in enumerate(["pick up the red cube", "open the drawer", "pick up the red cube"]):
+        s = sample(50 + i)
+        cams = {c.name: s["images"][c.key][0].numpy() for c in whole.cams}
+        args = (cams, s["state"][0].numpy(), task)
+        ref = whole.predict(*args, noise=s["noise"].clone())
+        if parts.graph is None:
+            parts.stage(*args)
+            parts.graph = ChunkGraphs(
+                SimpleNamespace(replay=parts.run_vision), SimpleNamespace(replay=parts.run_rest)
+            )
+        np.testing.assert_array_equal(parts.predict(*args, noise=s["noise"].clone()), ref)
+
+
 def test_engine_stage_scope_computes_the_same_chunk(imported: Path) -> None:
     """``compile_scope="stage"`` runs the same layer functions as one function per stage (what
     inductor then fuses across layers): the same chunk, exactly when eager, and through dynamo's
