@@ -224,8 +224,12 @@ def main() -> int:
             )
             for i in range(2)
         ]
-        r = record(name, host, ev, capture_s=cap, **extra, **split, **host_split(engine),
-                   final_bf16_vs_lerobot_fp32=max(chk))  # fmt: skip
+        try:
+            hs = host_split(engine)
+        except Exception as e:  # noqa: BLE001 - a diagnostic must not discard the timing
+            log(f"!! host_split of {name} failed: {e!r}")
+            hs = {"host_split_error": repr(e)}
+        r = record(name, host, ev, capture_s=cap, **extra, **split, **hs, final_bf16_vs_lerobot_fp32=max(chk))
         if name.removeprefix("ours_engine_") in profiles:
             try:
                 r["profile"] = profile_graphs(
@@ -336,7 +340,7 @@ def host_split(engine: Any, n: int = 50) -> dict[str, float]:
         engine._bufs["h_out"].copy_(engine._bufs["out"], non_blocking=True)
         C.sync()
         t.append(time.perf_counter())
-        for k, a, b in zip(names, t, t[1:], strict=True):
+        for k, a, b in zip(names, t[:-1], t[1:], strict=True):
             parts[k].append((b - a) * 1e3)
     return {f"host_{k}_ms": C.pct(v, 0.5) for k, v in parts.items()}
 

@@ -488,7 +488,7 @@ if triton is not None:
         ("split", bn, ks, 4 if bn * ks <= 8192 else 8, swap)
         for swap, bns in ((False, (16, 32, 64)), (True, (64, 128)))
         for bn in bns
-        for ks in (64, 128, 256)
+        for ks in (64, 128, 256, 512)
     ]  # fmt: skip
     _MM_TUNED: dict[tuple[int, ...], MMConfig] = {}
     # One program per head (BK, warps, stages; 256 keys: the whole prefix of a G0Tiny chunk in one

@@ -73,3 +73,35 @@ def test_train_tiny(tmp_path: Path) -> None:
         assert c["steps"] == 4 and len(c["loss_graph"]) == 4
         assert c["loss_max_rel"] == 0.0 and c["weights_diff_rel_to_update"] == 0.0
         assert c["update_norm_eager"] > 0
+
+
+def test_host_split_follows_predict(tmp_path: Path) -> None:
+    """The graphed variants' host breakdown, run on the CPU with the two chunk parts called directly
+    in place of their CUDA graphs: every step timed, and the chunk it leaves is ``predict``'s."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    import torch
+
+    sys.path.insert(0, str(REPO / "bench"))
+    import g0tiny_common as C
+    import g0tiny_infer as I
+
+    from plug_vla.accel.smolvla import ChunkGraphs, SmolVLAEngine
+
+    cfg = C.tiny_cfg(tmp_path / "vlm")
+    lcfg, lr = C.build_lerobot(cfg, 32)
+    _, _, ours = C.save_and_import(lr, lcfg, cfg, tmp_path)
+    e = SmolVLAEngine(ours, dtype=torch.float32)
+    x = C.host_inputs(1, e.size[0])[0]
+    e.stage(C.engine_images(e, x), x["state"], x["task"])
+    e.graph = ChunkGraphs(SimpleNamespace(replay=e.run_vision), SimpleNamespace(replay=e.run_rest))
+    split = I.host_split(e, n=3)
+    assert set(split) == {
+        f"host_{k}_ms" for k in ("frames", "launch_vision", "stage_rest", "launch_rest", "wait")
+    }
+    assert all(v >= 0 for v in split.values())
+    noise = torch.randn(1, C.CHUNK, 32)
+    a = e.predict(C.engine_images(e, x), x["state"], x["task"], noise=noise)
+    e.graph = None
+    np.testing.assert_array_equal(e.predict(C.engine_images(e, x), x["state"], x["task"], noise=noise), a)
