@@ -831,9 +831,10 @@ class SmolVLAEngine:
         self._ensure_buffers(images)
         b = self._bufs
         assert b is not None
+        hi = b["h_img"].numpy()
         for i, cam in enumerate(self.cams):  # each camera's upload overlaps the next one's host copy
-            # torch's copy (threaded for a frame this size) into pinned memory, then up
-            b["h_img"][0, i].copy_(torch.from_numpy(np.ascontiguousarray(images[cam.name])))
+            # numpy's single-threaded copy: torch's threaded one stalls when the host's cores are busy
+            hi[0, i] = images[cam.name]
             b["img"][0, i].copy_(b["h_img"][0, i], non_blocking=True)
 
     def stage_rest(self, state: np.ndarray, instruction: str, noise: Tensor | None = None) -> None:
