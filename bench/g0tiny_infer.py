@@ -53,7 +53,8 @@ def main() -> int:
         "and their _graph forms: the same with inductor's max-autotune-no-cudagraphs mode; stage_math, "
         "stage_eff (+ _graph): stage with the expert's attention on SDPA's math / memory-efficient kernel; "
         "stage_tri (+ _graph): the expert layers through the Triton kernels (plug_vla.accel.kernels); "
-        "stage_tria (+ _graph): its attention kernel only; stage_tri_nopdl (+ _graph): stage_tri without "
+        "stage_tria (+ _graph): its attention kernel only; stage_trl (+ _graph): stage_tri with the LLM "
+        "prefix's products through the kernels too; stage_tri_nopdl (+ _graph): stage_tri without "
         "programmatic dependent launch",
     )
     ap.add_argument(
@@ -372,6 +373,13 @@ ENGINE_KINDS: dict[str, Callable[[bool], dict[str, Any]]] = {
     # Triton code itself, interpreted)
     "stage_tri": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton"},
     "stage_tria": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton-attn"},
+    # stage_tri with the LLM prefix's products through the same kernels
+    "stage_trl": lambda gpu: {
+        "compile": gpu,
+        "compile_scope": "stage",
+        "expert_kernels": "triton",
+        "llm_kernels": True,
+    },  # fmt: skip
     # stage_tri without programmatic dependent launch (plug_vla.accel.kernels.PDL off while it runs)
     "stage_tri_nopdl": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton"},
 }

@@ -38,7 +38,7 @@ except ImportError:  # pragma: no cover - triton ships with CUDA builds of torch
     triton = None  # type: ignore[assignment]
 
 INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
-MAX_ROWS = 128  # skinny_linear's kernel serves at most this many rows (more: F.linear)
+MAX_ROWS = 256  # skinny_linear's kernel serves at most this many rows (more: F.linear)
 # Programmatic dependent launch on Hopper and later (each kernel's start overlaps the previous
 # kernel's end); PLUG_VLA_PDL=0 turns it off. Read when a kernel is launched (or captured).
 PDL = os.environ.get("PLUG_VLA_PDL", "1") == "1"
@@ -489,7 +489,7 @@ if triton is not None:
         for swap, bns in ((False, (16, 32, 64)), (True, (64, 128)))
         for bn in bns
         for ks in (64, 128, 256, 512)
-    ]  # fmt: skip
+    ] + [("split", 16, 1024, 8, False), ("split", 32, 1024, 8, False)]  # fmt: skip
     _MM_TUNED: dict[tuple[int, ...], MMConfig] = {}
     # One program per head (BK, warps, stages; 256 keys: the whole prefix of a G0Tiny chunk in one
     # block) or split over key blocks ("split", BK, warps)

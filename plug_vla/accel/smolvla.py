@@ -90,28 +90,39 @@ def vision_layer(
 
 def llm_layer(
     x: Tensor, cos: Tensor, sin: Tensor, mask: Tensor, inw: Tensor, qkvw: Tensor, ow: Tensor, postw: Tensor,
-    guw: Tensor, dw: Tensor, *, heads: int, kvh: int, hd: int, eps: float,
+    guw: Tensor, dw: Tensor, *, heads: int, kvh: int, hd: int, eps: float, kernels: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
-    """Llama decoder layer over the whole prefix; returns (x, K after RoPE, V) of this layer."""
+    """Llama decoder layer over the whole prefix; returns (x, K after RoPE, V) of this layer.
+    ``kernels``: its products through plug_vla.accel.kernels' skinny GEMM, norms, SwiGLU and
+    residuals inside (the attention stays SDPA's)."""
     b, n, _ = x.shape
-    h = rms(x, inw, eps)
-    q, k, v = F.linear(h, qkvw).split([heads * hd, kvh * hd, kvh * hd], -1)
+    if kernels:
+        qkv = K.skinny_linear(x, qkvw, norm=inw, eps=eps)
+    else:
+        qkv = F.linear(rms(x, inw, eps), qkvw)
+    q, k, v = qkv.split([heads * hd, kvh * hd, kvh * hd], -1)
     q = apply_rope(q.view(b, n, heads, hd).transpose(1, 2), cos, sin)
     k = apply_rope(k.view(b, n, kvh, hd).transpose(1, 2), cos, sin)
     v = v.view(b, n, kvh, hd).transpose(1, 2)
     g = heads // kvh
     o = F.scaled_dot_product_attention(q, expand(k, g), expand(v, g), attn_mask=mask)
-    x = x + F.linear(o.transpose(1, 2).reshape(b, n, heads * hd), ow)
+    o = o.transpose(1, 2).reshape(b, n, heads * hd)
+    if kernels:
+        x = K.skinny_linear(o, ow, res=x)
+        return _expert_mlp(x, postw, guw, dw, eps, K.skinny_linear), k, v
+    x = x + F.linear(o, ow)
     gate, up = F.linear(rms(x, postw, eps), guw).chunk(2, -1)
     return x + F.linear(F.silu(gate) * up, dw), k, v
 
 
 def llm_kv(
-    x: Tensor, cos: Tensor, sin: Tensor, inw: Tensor, kvw: Tensor, *, kvh: int, hd: int, eps: float
-) -> tuple[Tensor, Tensor]:
+    x: Tensor, cos: Tensor, sin: Tensor, inw: Tensor, kvw: Tensor, *, kvh: int, hd: int, eps: float,
+    kernels: bool = False,
+) -> tuple[Tensor, Tensor]:  # fmt: skip
     """The last LLM layer: only its K/V are read (by the expert)."""
     b, n, _ = x.shape
-    k, v = F.linear(rms(x, inw, eps), kvw).view(b, n, 2, kvh, hd).permute(2, 0, 3, 1, 4)
+    kv = K.skinny_linear(x, kvw, norm=inw, eps=eps) if kernels else F.linear(rms(x, inw, eps), kvw)
+    k, v = kv.view(b, n, 2, kvh, hd).permute(2, 0, 3, 1, 4)
     return apply_rope(k, cos, sin), v
 
 
@@ -322,7 +333,8 @@ class SmolVLAEngine:
     ``expert_kernels="triton"`` runs the expert layers through plug_vla.accel.kernels instead (one
     attention kernel per layer with RoPE and masks inside, skinny GEMMs with SwiGLU fused): fewer,
     fuller kernels in the denoising loop; ``"triton-attn"`` the attention kernel only (products on
-    cuBLAS); inference only (the kernels have no backward).
+    cuBLAS); ``llm_kernels=True`` the LLM prefix's products the same way (norms, SwiGLU and
+    residuals inside); inference only (the kernels have no backward).
 
     ``predict`` takes host numpy images (H, W, 3) or (3, H, W) uint8, the raw state and the
     instruction, and returns host numpy actions (H, raw action dim); ``capture()`` records it as
@@ -340,6 +352,7 @@ class SmolVLAEngine:
         compile_mode: str | None = None,
         expert_attention: Iterable[str] = (),
         expert_kernels: str = "torch",
+        llm_kernels: bool = False,
         text_len: int | None = None,
     ) -> None:
         from plug_vla.backbones.smolvlm import SmolVLMBackbone
@@ -401,6 +414,7 @@ class SmolVLAEngine:
                 f"expert_kernels={expert_kernels!r} brings its own attention: leave expert_attention empty"
             )
         self.expert_kernels = expert_kernels
+        self.llm_kernels = bool(llm_kernels)
         self._functions(compile)
         self._pack_cache: dict[tuple[Any, ...], tuple[Any, Tensor]] = {}
         self.refresh()
@@ -452,8 +466,8 @@ class SmolVLAEngine:
             "attn": (self.expert_kernels,) if self.kernels else self.expert_attention,
         }
         self.f_vis = bind("vision", vision_layer, heads=self.v_heads, eps=self.v_eps)
-        self.f_llm = bind("llm", llm_layer, **kw)
-        self.f_llm_kv = bind("llm", llm_kv, kvh=self.kvh, hd=self.hd, eps=self.eps)
+        self.f_llm = bind("llm", llm_layer, **kw, kernels=self.llm_kernels)
+        self.f_llm_kv = bind("llm", llm_kv, kvh=self.kvh, hd=self.hd, eps=self.eps, kernels=self.llm_kernels)
         self.f_state = bind("llm", llm_state_layer, **kw)
         self.f_joint = bind("expert", expert_joint, kvh=self.e_kvh, **ekw)
         self.f_cross = bind("expert", expert_cross, **ekw)
@@ -917,8 +931,10 @@ class SmolVLAEngine:
     ) -> Tensor:  # fmt: skip
         """The flow-matching loss of one batch (device tensors, raw state/actions): lerobot's
         ``SmolVLAPolicy.forward`` for the same noise and time. ``full``: gradients into the VLM too."""
-        if self.kernels:
-            raise ContractError("SmolVLAEngine(expert_kernels=...) is for inference: train with 'torch'")
+        if self.kernels or self.llm_kernels:
+            raise ContractError(
+                "SmolVLAEngine(expert_kernels=..., llm_kernels=...) is for inference: train with the defaults"
+            )
         p = self.packs(cache_frozen=True)
         b = images.shape[0]
         st, aff = self.state_aff, self.action_aff

@@ -142,7 +142,7 @@ _, _, ours = C.save_and_import(lr, lcfg, cfg, work)
 x = C.host_inputs(1, 32)[0]
 noise = torch.randn(1, C.CHUNK, 32, generator=torch.Generator().manual_seed(0))
 ref = SmolVLAEngine(ours, dtype=torch.float32)
-fast = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton")
+fast = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton", llm_kernels=True)
 a = ref.predict(C.engine_images(ref, x), x["state"], x["task"], noise=noise)
 b = fast.predict(C.engine_images(fast, x), x["state"], x["task"], noise=noise)
 left = sum(int(cnt.abs().sum()) for _, cnt in K._SPLIT.values())  # every count back at zero
@@ -154,7 +154,8 @@ print("RESULT", float(np.abs(a - b).max()), float(np.abs(a).max()), left, len(K.
 @pytest.mark.parametrize("first", ["looped", "split"])
 def test_engine_chunk_through_the_interpreted_kernels(tmp_path: Path, first: str) -> None:
     """The bench's tiny G0Tiny (2 joint + 2 cross expert layers, 32-step chunk, 10 steps): the
-    engine with ``expert_kernels="triton"`` running the Triton code gives the default engine's chunk,
+    engine with ``expert_kernels="triton", llm_kernels=True`` running the Triton code gives the
+    default engine's chunk,
     through the one-block kernels or the split-K ones (every product and attention split, ~1,000
     launches sharing the counts, all back at zero after the chunk)."""
     out = interpreted(ENGINE_CHECK, str(tmp_path), first)

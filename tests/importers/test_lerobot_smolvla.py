@@ -366,8 +366,8 @@ def test_engine_expert_attention_backend_is_a_compiled_constant(imported: Path) 
 def test_engine_expert_kernels_compute_the_same_chunk(imported: Path) -> None:
     """``expert_kernels="triton"`` (plug_vla.accel.kernels; on the CPU their PyTorch reference, the
     Triton code itself in tests/accel/test_kernels.py): the same chunk here (6-step chunk, unexpanded
-    grouped K/V, the (B, P) mask), also traced whole by dynamo with the custom ops in the graph;
-    refused for training and beside ``expert_attention``."""
+    grouped K/V, the (B, P) mask), with ``llm_kernels`` too, also traced whole by dynamo with the
+    custom ops in the graph; refused for training and beside ``expert_attention``."""
     from plug_vla.accel.smolvla import SmolVLAEngine
     from plug_vla.contracts import ContractError
     from plug_vla.policy import VLAPolicy
@@ -380,14 +380,17 @@ def test_engine_expert_kernels_compute_the_same_chunk(imported: Path) -> None:
     ref = ref_engine.predict(*args, noise=s["noise"].clone())
     fast = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton")
     np.testing.assert_allclose(fast.predict(*args, noise=s["noise"].clone()), ref, rtol=0, atol=TOL)
+    both = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton", llm_kernels=True)
+    np.testing.assert_allclose(both.predict(*args, noise=s["noise"].clone()), ref, rtol=0, atol=TOL)
     attn_only = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton-attn")
     np.testing.assert_allclose(attn_only.predict(*args, noise=s["noise"].clone()), ref, rtol=0, atol=TOL)
     torch._dynamo.reset()
-    traced = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton", compile=("expert",),
-                           compile_scope="stage", compile_backend="aot_eager")  # fmt: skip
+    traced = SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="triton", llm_kernels=True,
+                           compile=("expert", "llm"), compile_scope="stage", compile_backend="aot_eager")  # fmt: skip
     np.testing.assert_allclose(traced.predict(*args, noise=s["noise"].clone()), ref, rtol=0, atol=TOL)
-    with pytest.raises(ContractError, match="inference"):
-        fast.loss(*[torch.zeros(1)] * 7)
+    for engine in (fast, SmolVLAEngine(ours, dtype=torch.float32, llm_kernels=True)):
+        with pytest.raises(ContractError, match="inference"):
+            engine.loss(*[torch.zeros(1)] * 7)
     with pytest.raises(ValueError, match="'cutlass'"):
         SmolVLAEngine(ours, dtype=torch.float32, expert_kernels="cutlass")
     with pytest.raises(ValueError, match="expert_attention"):
