@@ -489,7 +489,7 @@ if triton is not None:
         for swap, bns in ((False, (16, 32, 64)), (True, (64, 128)))
         for bn in bns
         for ks in (64, 128, 256, 512)
-    ] + [("split", 16, 1024, 8, False), ("split", 32, 1024, 8, False)]  # fmt: skip
+    ]  # fmt: skip
     _MM_TUNED: dict[tuple[int, ...], MMConfig] = {}
     # One program per head (BK, warps, stages; 256 keys: the whole prefix of a G0Tiny chunk in one
     # block) or split over key blocks ("split", BK, warps)
