@@ -14,7 +14,8 @@ arranged for speed:
 - each denoising step's time embedding and its share of the first time-MLP layer precomputed;
 - uint8 images, state normalization and action unnormalization on the device;
 - optionally ``torch.compile`` of each layer function (weights are arguments, so one compiled graph
-  serves every layer of a kind) and one CUDA graph for the whole chunk (static buffers in and out).
+  serves every layer of a kind) and the chunk as two CUDA graphs, vision and the rest, so that the
+  instruction, state and noise are staged while vision runs (static buffers in and out).
 
 Training (``loss``) uses the same layer functions with autograd: with the VLM frozen, the vision
 tower and the prefix run without gradients and only the state token goes through the frozen LLM
@@ -338,7 +339,7 @@ class SmolVLAEngine:
 
     ``predict`` takes host numpy images (H, W, 3) or (3, H, W) uint8, the raw state and the
     instruction, and returns host numpy actions (H, raw action dim); ``capture()`` records it as
-    one CUDA graph.
+    two CUDA graphs (``ChunkGraphs``: vision, then the rest).
     """
 
     def __init__(
