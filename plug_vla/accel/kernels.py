@@ -16,6 +16,13 @@ arithmetic (bench/NOTES.md, the kernel profile of session 6). Two kernels cut bo
   long side) is chosen per shape by timing, with cuBLAS plus separate elementwise kernels among
   the candidates.
 
+Each has a one-block form and a split form, chosen per shape by timing: the product split over K
+(each program one slice as a single tile) and the attention over key blocks, the block's last
+program merging the float32 partials in order from a per-device workspace (so split launches on a
+device run on one stream at a time, as the engine runs them). On Hopper every kernel uses
+programmatic dependent launch (``PDL``): the weight tiles and the prefix K/V are loaded before
+waiting on the previous kernel, so they stream while it finishes.
+
 Both are ``torch.library`` custom ops (opaque to inductor, recorded by CUDA graphs) with a plain
 PyTorch implementation on the CPU. ``TRITON_INTERPRET=1`` runs the Triton code on CPU tensors,
 which is how CI checks the kernels themselves (tests/accel/test_kernels.py).
@@ -138,6 +145,22 @@ if triton is not None:
         return (x * cos + sign * xr * sin).to(dt)
 
     @triton.jit
+    def _rope_queries(Q, COS, SIN, b, h, rq, rd, NQ, sqb, sqn, sqh, sqd, scb, scn, scd, D: tl.constexpr):
+        """Head ``h``'s query rows after RoPE, with what the action keys' RoPE reuses: the rows'
+        cos / sin, each column's RoPE partner and sign, the valid-row mask."""
+        half = D // 2
+        rot = (rd + half) % D  # RoPE's partner column
+        sign = tl.where(rd < half, -1.0, 1.0)
+        cs_off = b * scb + rq[:, None] * scn + (rd % half)[None, :] * scd
+        qm = rq[:, None] < NQ
+        cos = tl.load(COS + cs_off, mask=qm, other=0.0)
+        sin = tl.load(SIN + cs_off, mask=qm, other=0.0)
+        q = _rope_rows(
+            Q + b * sqb + rq[:, None] * sqn + h * sqh, rd, rot, sqd, qm, cos, sin, sign, Q.dtype.element_ty
+        )
+        return q, cos, sin, rot, sign, qm
+
+    @triton.jit
     def _softmax_step(s, v, m_i, l_i, acc, PREC: tl.constexpr):
         """One block of keys into the running (max, sum, output) of an online softmax."""
         m_new = tl.maximum(m_i, tl.max(s, 1))
@@ -194,15 +217,8 @@ if triton is not None:
         h = pid % H
         rq = tl.arange(0, BQ)
         rd = tl.arange(0, D)
-        half = D // 2
-        rot = (rd + half) % D  # RoPE's partner column
-        sign = tl.where(rd < half, -1.0, 1.0)
-        cs_off = b * scb + rq[:, None] * scn + (rd % half)[None, :] * scd
-        qm = rq[:, None] < NQ
-        cos = tl.load(COS + cs_off, mask=qm, other=0.0)
-        sin = tl.load(SIN + cs_off, mask=qm, other=0.0)
-        q = _rope_rows(
-            Q + b * sqb + rq[:, None] * sqn + h * sqh, rd, rot, sqd, qm, cos, sin, sign, Q.dtype.element_ty
+        q, cos, sin, rot, sign, qm = _rope_queries(
+            Q, COS, SIN, b, h, rq, rd, NQ, sqb, sqn, sqh, sqd, scb, scn, scd, D
         )
         m_i = tl.full((BQ,), -3.0e38, tl.float32)
         l_i = tl.zeros((BQ,), tl.float32)
@@ -282,15 +298,8 @@ if triton is not None:
         add = tl.load(MASK + b * smb + rk * smp, mask=km, other=-3.0e38).to(tl.float32)
         if PDL:
             _gdc()
-        half = D // 2
-        rot = (rd + half) % D
-        sign = tl.where(rd < half, -1.0, 1.0)
-        cs_off = b * scb + rq[:, None] * scn + (rd % half)[None, :] * scd
-        qm = rq[:, None] < NQ
-        cos = tl.load(COS + cs_off, mask=qm, other=0.0)
-        sin = tl.load(SIN + cs_off, mask=qm, other=0.0)
-        q = _rope_rows(
-            Q + b * sqb + rq[:, None] * sqn + h * sqh, rd, rot, sqd, qm, cos, sin, sign, Q.dtype.element_ty
+        q, cos, sin, rot, sign, qm = _rope_queries(
+            Q, COS, SIN, b, h, rq, rd, NQ, sqb, sqn, sqh, sqd, scb, scn, scd, D
         )
         if j < NB:
             s = _dot(q, tl.trans(k), PREC) * scale + add[None, :]
