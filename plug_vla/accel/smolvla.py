@@ -785,50 +785,34 @@ class SmolVLAEngine:
         self._hwc = hwc
         self.graph = None
 
-    def run_static(self, stop: str | None = None) -> Tensor:
-        """One chunk from the static device buffers into ``out`` (what the CUDA graph records)."""
-        b = self._bufs
-        assert b is not None
-        r = self.chunk(
-            b["img"], b["cmask"], b["ids"], b["tmask"], b["state"], b["noise"], hwc=self._hwc, stop=stop
+    @property
+    def _staged(self) -> dict[str, Tensor]:
+        """The static device (and pinned host) buffers, once an observation was staged."""
+        if self._bufs is None:
+            raise RuntimeError("stage one observation first")
+        return self._bufs
+
+    def _on_buffers(self, **kw: Any) -> Tensor:
+        """``chunk`` on the static device buffers (what the CUDA graphs record)."""
+        b = self._staged
+        return self.chunk(
+            b["img"], b["cmask"], b["ids"], b["tmask"], b["state"], b["noise"], hwc=self._hwc, **kw
         )
+
+    def run_static(self, stop: str | None = None) -> Tensor:
+        """One chunk (or its first stages) from the static device buffers, into ``out``."""
+        r = self._on_buffers(stop=stop)
         if stop is None:
-            b["out"].copy_(r)
+            self._staged["out"].copy_(r)
         return r
 
     def run_vision(self) -> None:
         """The chunk's vision stage from the uploaded frames into ``feats`` (the first graph)."""
-        b = self._bufs
-        assert b is not None
-        b["feats"].copy_(
-            self.chunk(
-                b["img"],
-                b["cmask"],
-                b["ids"],
-                b["tmask"],
-                b["state"],
-                b["noise"],
-                hwc=self._hwc,
-                stop="vision",
-            )
-        )
+        self._staged["feats"].copy_(self._on_buffers(stop="vision"))
 
     def run_rest(self) -> None:
         """The rest of the chunk from ``feats`` into ``out`` (the second graph)."""
-        b = self._bufs
-        assert b is not None
-        b["out"].copy_(
-            self.chunk(
-                b["img"],
-                b["cmask"],
-                b["ids"],
-                b["tmask"],
-                b["state"],
-                b["noise"],
-                hwc=self._hwc,
-                feats=b["feats"],
-            )
-        )
+        self._staged["out"].copy_(self._on_buffers(feats=self._staged["feats"]))
 
     def stage(
         self,
