@@ -380,9 +380,10 @@ ENGINE_KINDS: dict[str, Callable[[bool], dict[str, Any]]] = {
         "expert_kernels": "triton",
         "llm_kernels": True,
     },  # fmt: skip
-    # stage_tri without programmatic dependent launch (plug_vla.accel.kernels.PDL off while it runs)
-    "stage_tri_nopdl": lambda gpu: {"compile": gpu, "compile_scope": "stage", "expert_kernels": "triton"},
 }
+# stage_tri without programmatic dependent launch (the bench turns plug_vla.accel.kernels.PDL off
+# while a variant named *nopdl* runs)
+ENGINE_KINDS["stage_tri_nopdl"] = ENGINE_KINDS["stage_tri"]
 
 
 def profile_graphs(graphs: dict[str, Any], out: Path, name: str, reps: int = 5) -> dict[str, Any]:

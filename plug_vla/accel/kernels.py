@@ -171,6 +171,20 @@ if triton is not None:
         return m_new, l_i, acc
 
     @triton.jit
+    def _softmax_block(s, v, PREC: tl.constexpr):
+        """One block of scores alone: its row max, row sum and unnormalized output (a partial)."""
+        m = tl.max(s, 1)
+        p = tl.exp(s - m[:, None])
+        return m, tl.sum(p, 1), _dot(p.to(v.dtype), v, PREC)
+
+    @triton.jit
+    def _arrive(CNT, blk):
+        """Count this program's partial (already written) in block ``blk``; returns how many came
+        before it, so the block's last program (which merges, then resets the count) sees S - 1."""
+        tl.debug_barrier()  # every thread's partial written before the count says so
+        return tl.atomic_add(CNT + blk, 1, sem="acq_rel", scope="gpu")
+
+    @triton.jit
     def _gdc():
         """Programmatic dependent launch (Hopper): wait for the previous kernel to finish (its writes
         visible), then let the next one launch, so that its start (and its weight loads) overlap this
@@ -302,11 +316,7 @@ if triton is not None:
             Q, COS, SIN, b, h, rq, rd, NQ, sqb, sqn, sqh, sqd, scb, scn, scd, D
         )
         if j < NB:
-            s = _dot(q, tl.trans(k), PREC) * scale + add[None, :]
-            m_i = tl.max(s, 1)
-            p = tl.exp(s - m_i[:, None])
-            l_i = tl.sum(p, 1)
-            acc = _dot(p.to(v.dtype), v, PREC)
+            m_i, l_i, acc = _softmax_block(_dot(q, tl.trans(k), PREC) * scale + add[None, :], v, PREC)
         else:
             hs = h // GS
             ka = _rope_rows(
@@ -318,10 +328,7 @@ if triton is not None:
             )
             sa = _dot(q, tl.trans(ka), PREC) * scale
             sa = tl.where((rq[None, :] <= rq[:, None]) & (rq[None, :] < NQ), sa, -3.0e38)
-            m_i = tl.max(sa, 1)
-            pa = tl.exp(sa - m_i[:, None])
-            l_i = tl.sum(pa, 1)
-            acc = _dot(pa.to(va.dtype), va, PREC)
+            m_i, l_i, acc = _softmax_block(sa, va, PREC)
         SK: tl.constexpr = NB + JOINT
         slot: tl.constexpr = BQ * D + 2 * BQ
         base = WS + (pid * SK + j) * slot
@@ -329,9 +336,7 @@ if triton is not None:
         tl.store(base + off, acc)
         tl.store(base + BQ * D + rq, m_i)
         tl.store(base + BQ * D + BQ + rq, l_i)
-        tl.debug_barrier()  # every thread's partial written before the count says so
-        done = tl.atomic_add(CNT + pid, 1, sem="acq_rel", scope="gpu")
-        if done == SK - 1:
+        if _arrive(CNT, pid) == SK - 1:
             m = tl.full((BQ,), -3.0e38, tl.float32)
             tot = tl.zeros((BQ,), tl.float32)
             o = tl.zeros((BQ, D), tl.float32)
@@ -468,9 +473,7 @@ if triton is not None:
                 tl.store(base + BM * BN + off, acc2)
             if NORM:
                 tl.store(base + 2 * BM * BN + ro, ss)
-            tl.debug_barrier()  # every thread's partial written before the count says so
-            done = tl.atomic_add(CNT + blk, 1, sem="acq_rel", scope="gpu")
-            if done == S - 1:
+            if _arrive(CNT, blk) == S - 1:
                 acc = tl.zeros((BM, BN), tl.float32)
                 acc2 = tl.zeros((BM, BN), tl.float32)
                 ss = tl.zeros((BM,), tl.float32)

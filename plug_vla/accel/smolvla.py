@@ -110,7 +110,7 @@ def llm_layer(
     o = o.transpose(1, 2).reshape(b, n, heads * hd)
     if kernels:
         x = K.skinny_linear(o, ow, res=x)
-        return _expert_mlp(x, postw, guw, dw, eps, K.skinny_linear), k, v
+        return _mlp_block(x, postw, guw, dw, eps, K.skinny_linear), k, v
     x = x + F.linear(o, ow)
     gate, up = F.linear(rms(x, postw, eps), guw).chunk(2, -1)
     return x + F.linear(F.silu(gate) * up, dw), k, v
@@ -164,7 +164,7 @@ def expert_joint(
         o = K.expert_attention(
             q, kp, vp, mask, cos[:, 0].expand(b, -1, -1), sin[:, 0].expand(b, -1, -1), k, v
         )
-        return _expert_mlp(mm(o, ow, res=x), n2w, guw, dw, eps, mm)
+        return _mlp_block(mm(o, ow, res=x), n2w, guw, dw, eps, mm)
     q, k, v = F.linear(rms(x, n1w, eps), qkvw).split([heads * hd, kvh * hd, kvh * hd], -1)
     q = apply_rope(q.reshape(b, n, heads, hd).transpose(1, 2), cos, sin)
     k = k.reshape(b, n, kvh, hd).transpose(1, 2)
@@ -190,7 +190,7 @@ def expert_cross(
         mm = _products(attn)
         q = mm(x, qw, norm=n1w, eps=eps).unflatten(-1, (heads, hd))
         o = K.expert_attention(q, kc, vc, mask, cos[:, 0].expand(b, -1, -1), sin[:, 0].expand(b, -1, -1))
-        return _expert_mlp(mm(o, ow, res=x), n2w, guw, dw, eps, mm)
+        return _mlp_block(mm(o, ow, res=x), n2w, guw, dw, eps, mm)
     q = apply_rope(F.linear(rms(x, n1w, eps), qw).view(b, n, heads, hd).transpose(1, 2), cos, sin)
     o = attend(q, kc, vc, mask, attn)
     x = x + F.linear(o.transpose(1, 2).reshape(b, n, heads * hd), ow)
@@ -207,11 +207,12 @@ def _products(attn: tuple[str, ...]) -> Callable[..., Tensor]:
     return K.skinny_linear if attn == ("triton",) else K.linear_reference
 
 
-def _expert_mlp(
+def _mlp_block(
     x: Tensor, n2w: Tensor, guw: Tensor, dw: Tensor, eps: float, mm: Callable[..., Tensor]
 ) -> Tensor:
-    """The expert's SwiGLU block; with the skinny-GEMM kernel the norm and SwiGLU run inside the
-    gate|up product and the residual inside the down product."""
+    """A layer's SwiGLU block through ``mm`` (the expert's and, with ``llm_kernels``, the LLM's); with
+    the skinny-GEMM kernel the norm and SwiGLU run inside the gate|up product and the residual
+    inside the down product."""
     return mm(mm(x, guw, gated=True, norm=n2w, eps=eps), dw, res=x)
 
 
@@ -828,8 +829,7 @@ class SmolVLAEngine:
     def stage_frames(self, images: Mapping[str, np.ndarray]) -> None:
         """The frames into pinned memory and up: all the vision stage needs."""
         self._ensure_buffers(images)
-        b = self._bufs
-        assert b is not None
+        b = self._staged
         hi = b["h_img"].numpy()
         for i, cam in enumerate(self.cams):  # each camera's upload overlaps the next one's host copy
             # numpy's single-threaded copy: torch's threaded one stalls when the host's cores are busy
@@ -838,8 +838,7 @@ class SmolVLAEngine:
 
     def stage_rest(self, state: np.ndarray, instruction: str, noise: Tensor | None = None) -> None:
         """The instruction's ids (unless unchanged), the raw state and the noise, up."""
-        b = self._bufs
-        assert b is not None
+        b = self._staged
         if instruction != self._staged_text:  # the device buffers already hold the last one's ids
             ids, n = self.tokens(instruction)
             b["h_ids"][0] = torch.tensor(ids)
@@ -866,8 +865,7 @@ class SmolVLAEngine:
         host raw actions (H, raw action dim). Runs the CUDA graphs when they were captured: vision's
         first, then the rest of the inputs are staged while it runs, then the rest of the chunk."""
         self.stage_frames(images)
-        b = self._bufs
-        assert b is not None
+        b = self._staged
         if self.graph is not None:
             self.graph.vision.replay()
             self.stage_rest(state, instruction, noise)
