@@ -135,6 +135,16 @@ class Embodiment:
     def action_keys(self) -> Sequence[VectorKey]:
         raise NotImplementedError
 
+    def grippers(self) -> Sequence[Any]:
+        """Gripper dims and the convention their data follows (``gripper.GripperDecl``); ``plug-vla data
+        validate`` checks each against the stored values. Default: none declared."""
+        return ()
+
+    def to_command(self, actions: np.ndarray) -> np.ndarray:
+        """Decoded actions (dataset layout) -> the robot's / simulator's command convention, applied by
+        evaluation. Identity unless the data's convention differs from the command (libero_franka)."""
+        return actions
+
     def derived_keys(self) -> dict[str, Callable[[Mapping[str, Tensor]], Tensor]]:
         """Vector keys computed from other keys (e.g. an EEF pose from joints by forward kinematics).
 
@@ -406,7 +416,10 @@ class Embodiment:
         refs |= {a.relative_to for a in self.action_keys() if a.relative_to}
         # LeRobot stores 1-wide features as scalars: (B,) rows, (B, H) chunks; give them their dim back
         state_raw = {k: _vec(batch[k], 2) for k in refs if k in batch}
-        state = self._vector("state", self.state_keys(), state_raw, True)
+        if self.state_keys():
+            state = self._vector("state", self.state_keys(), state_raw, True)
+        else:  # a policy that reads no state (StarVLA's QwenOFT): (B, 0)
+            state = torch.zeros((_batch_of(batch, self.cameras(), self.config.instruction_key), 0))
         state = self._pad(state, self.config.pad_state_dim)
         b = state.shape[0]
         images, masks = self._images(batch, b, state.device, from_env=_from_env)
@@ -476,6 +489,16 @@ class Embodiment:
         if self.stats is None:
             raise StatsError(f"{self.name}: no stats to save")
         return json.dumps(self.stats, indent=1)
+
+
+def _batch_of(batch: Mapping[str, Any], cameras: Sequence[CameraKey], instruction_key: str) -> int:
+    """Batch size without a state vector: a camera's leading dim (4-D images), else the instructions."""
+    for c in cameras:
+        if c.key in batch:
+            img = torch.as_tensor(batch[c.key])
+            return int(img.shape[0]) if img.ndim == 4 else 1
+    instr = batch.get(instruction_key, [""])
+    return 1 if isinstance(instr, str) else len(instr)
 
 
 def _vec(x: Any, ndim: int) -> Tensor:
