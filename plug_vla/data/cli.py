@@ -35,16 +35,22 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from plug_vla.data.validate import validate
+    from plug_vla.data.validate import errors, validate
 
     emb = _embodiment(args)
-    problems = validate(args.root, args.repo_id, embodiment=emb, tolerance_s=args.tolerance_s)
+    problems = validate(
+        args.root, args.repo_id, embodiment=emb, tolerance_s=args.tolerance_s, media=args.media
+    )
     for p in problems:
         print(p)
     what = f" for embodiment {emb.name}" if emb is not None else ""
-    if problems:
-        print(f"{len(problems)} problem(s) in {args.root}{what}", file=sys.stderr)
+    n_err, n_warn = len(errors(problems)), len(problems) - len(errors(problems))
+    if n_err or (n_warn and args.strict):
+        print(f"{n_err} problem(s), {n_warn} warning(s) in {args.root}{what}", file=sys.stderr)
         return 1
+    if n_warn:
+        print(f"{args.root}: no problems, {n_warn} warning(s){what} (--strict fails on them)")
+        return 0
     print(f"{args.root}: no problems{what}")
     return 0
 
@@ -78,6 +84,14 @@ def add_parser(sub: Any) -> None:
             )
         if name == "validate":
             s.add_argument("--tolerance-s", type=float, default=1e-4, help="timestamp drift tolerance")
+            s.add_argument(
+                "--media",
+                choices=("full", "probe", "none"),
+                default="full",
+                help="full: decode every video frame (decode errors, frozen camera, camera lag); "
+                "probe: first and last frame of each episode (what train checks); none: no video",
+            )
+            s.add_argument("--strict", action="store_true", help="exit 1 on warnings too")
         if name == "stats":
             s.add_argument(
                 "--horizon", type=int, default=None, help="action chunk length for the model stats"

@@ -9,6 +9,7 @@ because "NaN somewhere" is not actionable and "NaN in observation.state, episode
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +19,9 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
+from tqdm.auto import tqdm
 
+from plug_vla.data import sanity
 from plug_vla.embodiments.base import Embodiment
 from plug_vla.embodiments.transforms import StatsError
 
@@ -31,15 +34,28 @@ NON_VECTOR = {"timestamp", "frame_index", "episode_index", "index", "task_index"
 
 @dataclass(frozen=True)
 class Problem:
+    """One finding. ``severity`` "error": training would fail or learn from broken data; "warning":
+    a heuristic of ``sanity.py`` (frozen_camera, gripper_stuck, camera_lag, action_units,
+    action_frame, state_units, instruction) with the ``value`` it measured, for a person to judge."""
+
     kind: str  # version | missing_camera | missing_key | shape | timestamp | frame_index | nan | stats_nan
-    #            zero_variance | missing_task | missing_video | video_span | length | model_stats
+    #            zero_variance | missing_task | missing_video | video_span | video_decode | length
+    #            model_stats | (warnings) frozen_camera | gripper_stuck | camera_lag | action_units
+    #            action_frame | state_units | instruction
     key: str
     episodes: tuple[int, ...]
     message: str
+    severity: str = "error"
+    value: float | None = None
 
     def __str__(self) -> str:
         eps = _eps(self.episodes)
-        return f"[{self.kind}] {self.key!r}: {self.message}" + (f" (episodes {eps})" if eps else "")
+        tag = self.kind if self.severity == "error" else f"{self.kind} warning"
+        return f"[{tag}] {self.key!r}: {self.message}" + (f" (episodes {eps})" if eps else "")
+
+
+def errors(problems: Iterable[Problem]) -> list[Problem]:
+    return [p for p in problems if p.severity == "error"]
 
 
 class DatasetError(ValueError):
@@ -57,18 +73,31 @@ class DatasetError(ValueError):
         super().__init__("\n".join(lines))
 
 
-def check_datasets(data: Any, embodiment: Embodiment) -> None:
+def check_datasets(data: Any, embodiment: Embodiment) -> list[Problem]:
     """Training's preflight: ``validate`` every dataset of a DataConfig; raise DatasetError on any
-    problem. Model-space stats are left to the datamodule, which computes them anyway."""
+    error, print and return the warnings. Model-space stats are left to the datamodule, which
+    computes them anyway; video is probed (first and last frame of every episode through lerobot's
+    decoder), not decoded in full, so a large dataset starts quickly."""
     found: dict[str, list[Problem]] = {}
+    warned: list[Problem] = []
     for spec in data.datasets:
         probs = validate(
-            spec.root, spec.repo_id, embodiment=embodiment, tolerance_s=data.tolerance_s, model_stats=False
+            spec.root,
+            spec.repo_id,
+            embodiment=embodiment,
+            tolerance_s=data.tolerance_s,
+            model_stats=False,
+            media="probe",
         )
-        if probs:
-            found[f"dataset {spec.repo_id} ({spec.root})"] = probs
+        if errors(probs):
+            found[f"dataset {spec.repo_id} ({spec.root})"] = errors(probs)
+        for p in probs:
+            if p.severity != "error":
+                warned.append(p)
+                print(f"dataset {spec.repo_id}: {p}", file=sys.stderr)
     if found:
         raise DatasetError(found)
+    return warned
 
 
 def _eps(eps: Iterable[int], limit: int = 20) -> str:
@@ -206,11 +235,16 @@ def validate(
     embodiment: Embodiment | str | None = None,
     tolerance_s: float = 1e-4,
     model_stats: bool = True,
+    media: str = "full",
+    config: sanity.SanityConfig | None = None,
 ) -> list[Problem]:
     """Every problem found, each naming its key and episodes; an empty list means ready to train.
 
     embodiment: check its declared cameras and vector slices against the dataset, restrict the
     variance check to dims that will be normalized, and compute its model-space stats.
+    media: "full" decodes every video frame (decoding errors, and the content heuristics of
+    ``sanity.py``: frozen camera, camera lag); "probe" decodes each episode's first and last frame
+    through lerobot's decoder (training's preflight); "none" reads no video.
     """
     emb = _resolve(embodiment)
     f = load_files(root)
@@ -228,6 +262,7 @@ def validate(
     probs += _check_stats(f, emb, every)
     probs += _check_tasks(f)
     probs += _check_videos(f)
+    probs += _check_content(f, emb, media, config or sanity.SanityConfig())
     blocking = ("missing_camera", "missing_key", "shape", "nan")
     if model_stats and emb is not None and not any(p.kind in blocking for p in probs):
         probs += _check_model_stats(root, repo_id, emb)
@@ -463,6 +498,74 @@ def _check_videos(f: DatasetFiles) -> list[Problem]:
             out.append(Problem("missing_video", key, tuple(missing), "video file missing for these episodes"))
         if span:
             out.append(Problem("video_span", key, tuple(span), "video span != episode length / fps"))
+    return out
+
+
+def _columns(f: DatasetFiles) -> sanity.Columns:
+    """Every float vector column split by episode (frame order), with info.json's dim names."""
+    keys = [k for k in f.vector_keys() if k in sanity.state_keys([k]) or k in sanity.action_keys([k])]
+    tab = f.data_columns(["episode_index", "frame_index", *keys])
+    ep, fi = tab["episode_index"].to_numpy(), tab["frame_index"].to_numpy()
+    order = np.lexsort((fi, ep))
+    ep = ep[order]
+    cuts = np.flatnonzero(np.diff(ep)) + 1
+    starts, stops = np.r_[0, cuts], np.r_[cuts, len(ep)]
+    data: dict[str, dict[int, np.ndarray]] = {}
+    names: dict[str, list[str]] = {}
+    for k in keys:
+        if k not in tab.column_names:
+            continue
+        try:
+            x = _vector(tab[k])[order]
+        except ValueError:
+            continue  # ragged rows: _check_rows reports them
+        if not np.isfinite(x).all():
+            continue  # _check_rows reports NaN rows; the heuristics would only repeat it
+        data[k] = {int(ep[a]): x[a:b] for a, b in zip(starts, stops, strict=True)}
+        n = f.features[k].get("names")
+        if isinstance(n, Mapping):
+            n = next(iter(n.values()), None)
+        names[k] = [str(v) for v in n] if isinstance(n, list) else []
+    return sanity.Columns(data, names)
+
+
+def _check_content(
+    f: DatasetFiles, emb: Embodiment | None, media: str, cfg: sanity.SanityConfig
+) -> list[Problem]:
+    """The content checks of ``sanity.py``: undecodable video (error) and the heuristics (warnings)."""
+    out: list[Problem] = []
+    rows = f.episodes.to_dict("records")
+    cols = _columns(f)
+    pairs = sanity.gripper_pairs(cols, emb)
+    grippers = {(a, d) for a, d, *_ in pairs} | {(s, j) for _, _, s, j, _ in pairs}
+    fits = sanity.action_fits(cols, emb, grippers, cfg)
+    out += sanity.check_gripper_stuck(Problem, cols, pairs, f.fps, cfg)
+    out += sanity.check_action_frames(Problem, fits, emb)
+    out += sanity.check_rotation_units(Problem, cols, emb)
+    if "tasks" in f.episodes:
+        tasks = {
+            int(e): [str(t) for t in (ts if ts is not None else [])]
+            for e, ts in zip(f.episodes["episode_index"], f.episodes["tasks"], strict=True)
+        }
+        out += sanity.check_instructions(Problem, tasks)
+    if media == "probe":
+        for key in f.video_keys():
+            bad = sanity.probe_videos(f.root, f.info, rows, key)
+            if bad:
+                msg = (
+                    f"video does not decode: {bad[min(bad)]}; training and predict would fail on these frames"
+                )
+                out.append(Problem("video_decode", key, tuple(sorted(bad)), msg))
+    elif media == "full":
+        video = {}
+        keys = f.video_keys()
+        for key in tqdm(keys, desc="decoding videos", disable=len(rows) * len(keys) < 200, leave=False):
+            video[key] = sanity.episode_frames(f.root, f.info, rows, key, cfg.gray_width)
+        out += sanity.check_media(Problem, video)
+        out += sanity.check_frozen(Problem, video, cols, f.fps, cfg, grippers)
+        out += sanity.check_lag(Problem, video, cols, fits, f.fps, cfg, grippers)
+    elif media != "none":
+        raise ValueError(f"validate: media={media!r}; use full, probe or none")
     return out
 
 

@@ -1,0 +1,120 @@
+"""The data sanity pass: each defect, recorded alone through lerobot's writer (``scenes.py``), is one
+named finding with its episodes and measured value; the clean recording of the same scene, and the
+shared synthetic LIBERO dataset, report none of them."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plug_vla.data.sanity import estimate_lag, fit_action, instruction_issue
+from plug_vla.data.validate import Problem, validate
+from tests.conftest import run_cli
+
+from . import scenes
+
+CAM = scenes.CAMERA
+
+
+@pytest.fixture(scope="session")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], Path]:
+    cache: dict[str, Path] = {}
+
+    def get(defect: str) -> Path:
+        if defect not in cache:
+            cache[defect] = scenes.write_scene(tmp_path_factory.mktemp(f"scene_{defect}") / "ds", defect)
+        return cache[defect]
+
+    return get
+
+
+def found(probs: list[Problem]) -> set[tuple[str, str, tuple[int, ...], str]]:
+    return {(p.kind, p.key, p.episodes, p.severity) for p in probs}
+
+
+def test_clean_scene_and_synthetic_report_nothing(scene, libero_root) -> None:
+    assert validate(scene("clean"), "t") == []
+    assert validate(libero_root, "t") == []
+
+
+def test_frozen_camera(scene) -> None:
+    (p,) = validate(scene("frozen"), "t")
+    assert (p.kind, p.key, p.episodes, p.severity) == ("frozen_camera", CAM, (1,), "warning")
+    a, b = scenes.FROZEN  # frames a..b-1 are one picture: b-a-1 unchanged steps, all while moving
+    assert p.value == pytest.approx((b - a - 1) / scenes.FPS)
+
+
+def test_gripper_stuck_in_one_episode(scene) -> None:
+    (p,) = validate(scene("stuck"), "t")
+    assert (p.kind, p.key, p.episodes, p.severity) == ("gripper_stuck", "observation.state", (1,), "warning")
+    assert p.value == pytest.approx(0.0) and "action[6]" in p.message and "observation.state[6]" in p.message
+
+
+def test_camera_lag(scene) -> None:
+    (p,) = validate(scene("lag"), "t")
+    assert (p.kind, p.key, p.severity) == ("camera_lag", CAM, "warning")
+    assert p.episodes == (0, 1, 2)
+    assert p.value == pytest.approx(scenes.LAG / scenes.FPS)
+
+
+def test_degrees_beside_radians(scene) -> None:
+    (p,) = validate(scene("degrees"), "t")
+    assert (p.kind, p.key, p.episodes, p.severity) == ("action_units", "action", (0, 1, 2), "warning")
+    assert p.value == pytest.approx(np.pi / 180, rel=1e-3)
+    assert "dims [3, 4, 5]" in p.message and "degrees" in p.message
+
+
+def test_absolute_beside_relative(scene) -> None:
+    (p,) = validate(scene("mixed"), "t")
+    assert (p.kind, p.key, p.episodes, p.severity) == ("action_frame", "action", (0, 1, 2), "warning")
+    assert "dims [0, 1, 2] absolute" in p.message and "dims [3, 4, 5] relative" in p.message
+
+
+def test_instructions_that_cannot_describe_a_task(scene) -> None:
+    probs = validate(scene("instructions"), "t")
+    assert found(probs) == {
+        ("instruction", "tasks", (0,), "warning"),
+        ("instruction", "tasks", (1,), "warning"),
+        ("instruction", "tasks", (2,), "warning"),
+    }
+    text = "\n".join(map(str, probs))
+    assert "no words" in text and "one word" in text and "repeated 3 times" in text
+    for ok in scenes.TASKS + ["Pick up the alphabet soup and place it in the basket"]:
+        assert instruction_issue(ok) is None, ok
+    assert instruction_issue("{task}") and instruction_issue("default task") and instruction_issue("go go go")
+
+
+def test_truncated_video_is_an_error_in_validate_and_the_cli(scene) -> None:
+    root = scene("truncated")
+    (p,) = validate(root, "t")
+    assert (p.kind, p.key, p.severity) == ("video_decode", CAM, "error")
+    assert p.episodes and 0 not in p.episodes  # the first episode is whole, the cut falls later
+    assert "decoded" in p.message and "file-000.mp4" in p.message
+    (q,) = validate(root, "t", media="probe")  # training's quick check, through lerobot's decoder
+    assert (q.kind, q.key, q.severity) == ("video_decode", CAM, "error") and q.episodes[-1] == 2
+    r = run_cli("data", "validate", str(root))
+    assert r.returncode == 1 and "[video_decode]" in r.stdout and "Traceback" not in r.stderr, r.stderr
+
+
+def test_cli_warnings_do_not_fail_unless_strict(scene) -> None:
+    root = scene("stuck")
+    r = run_cli("data", "validate", str(root))
+    assert r.returncode == 0 and "[gripper_stuck warning]" in r.stdout and "1 warning(s)" in r.stdout
+    assert run_cli("data", "validate", str(root), "--strict").returncode == 1
+
+
+def test_fit_and_lag_against_direct_numbers() -> None:
+    """The two estimators on series whose answer is known by construction."""
+    rng = np.random.default_rng(3)
+    s = np.cumsum(rng.normal(size=60))
+    assert fit_action(s[1:].copy(), s[:-1], 0.8).mode == "absolute"  # a_t = s_t+1
+    rel = fit_action(np.diff(s) * 2.0, s[:-1], 0.8)
+    assert rel.mode == "relative" and rel.slope == pytest.approx(0.5)  # a_t = 2 (s_t+1 - s_t)
+    c = np.abs(rng.normal(size=80))
+    for lag in (0, 2, 5):
+        m = np.r_[np.zeros(lag), c[: len(c) - lag]]  # image motion = command motion, ``lag`` late
+        got, r = estimate_lag([(m, c)], 8)
+        assert got == lag and r > 0.9
