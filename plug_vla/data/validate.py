@@ -259,6 +259,7 @@ def validate(
     if emb is not None:
         probs += _check_declared(emb, feats, every)
     probs += _check_rows(f, emb, tolerance_s)
+    probs += _check_gripper_convention(f, emb)
     probs += _check_stats(f, emb, every)
     probs += _check_tasks(f)
     probs += _check_videos(f)
@@ -614,3 +615,46 @@ def stats(
                     a = a.reshape(-1)[:3]
                 lines.append(f"  {n:<5} {np.array2string(a, precision=4, max_line_width=200, threshold=64)}")
     return "\n".join(lines)
+
+
+def _check_gripper_convention(f: DatasetFiles, emb: Embodiment | None) -> list[Problem]:
+    """The gripper values actually stored against the convention the embodiment declares for them
+    (``plug_vla.embodiments.gripper``): data recorded as 1 open / 0 close but read as LIBERO's -1 open /
+    +1 close (or the reverse) trains a policy that opens where it should close."""
+    from plug_vla.embodiments.gripper import CONVENTIONS, TOL, contradiction, seen
+
+    out: list[Problem] = []
+    if emb is None:
+        return out
+    for g in emb.grippers():
+        if g.key not in f.features:
+            continue  # _check_declared reports the missing key
+        tab = f.data_columns(["episode_index", g.key])
+        if g.key not in tab.column_names:
+            continue
+        x = _vector(tab[g.key])
+        if x.shape[1] <= g.index:
+            continue  # _check_declared reports the width
+        vals = x[:, g.index]
+        why = contradiction(vals, g.convention)
+        if why is None:
+            continue
+        others = [c for c in CONVENTIONS if c != g.convention and contradiction(vals, c) is None]
+        fix = (
+            f"set {g.option}={others[0]} in the embodiment config ({CONVENTIONS[others[0]]})"
+            if others
+            else "fix the recording: its gripper fits no known convention"
+        )
+        ep = tab["episode_index"].to_numpy()
+        evidence = (vals < -TOL) if g.convention == "open_1_close_0" else (np.abs(vals) <= TOL)
+        bad = (np.abs(vals) > 1 + TOL) | evidence
+        out.append(
+            Problem(
+                "gripper_convention",
+                f"{g.key}[{g.index}]",
+                tuple(int(e) for e in np.unique(ep[bad])),
+                f"{emb.name} declares {g.option}={g.convention} ({CONVENTIONS[g.convention]}), but the "
+                f"stored values are {seen(vals)}: {why}; {fix}",
+            )
+        )
+    return out
