@@ -46,6 +46,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         aliases=_aliases(args.alias), default_aliases=not args.no_default_aliases,
         default_prompt=args.default_prompt, error_format=args.error_format, limits=limits,
         torch_threads=args.torch_threads, log_requests=not args.quiet,
+        wire=args.wire, unnorm_key=args.unnorm_key, ckpt_path=str(Path(args.policy_dir).resolve()),
     )  # fmt: skip
     server = PolicyServer(policy, cfg, safety_factory=load_safety(args.safety, policy))
     if args.host not in ("127.0.0.1", "localhost", "::1") and not cfg.api_key:
@@ -111,7 +112,7 @@ def add_parser(sub: Any) -> None:
         "--safety",
         default=None,
         metavar="CONFIG",
-        help="apply plug_vla.safety's SafetyFilter to every chunk (one per connection): a YAML/JSON file "
+        help="apply plug_vla.serve.safety's SafetyFilter to every chunk (one per connection): a YAML/JSON file "
         "of SafetyConfig fields plus optional fk: panda and executed_steps: K (the client's replan "
         "interval), or 'default'",
     )
@@ -122,6 +123,19 @@ def add_parser(sub: Any) -> None:
         default="auto",
         help="error replies: text frames (what openpi's client raises on), msgpack dicts, or auto: "
         "msgpack when the client asks for it (X-Plug-VLA-Errors: msgpack), else text",
+    )
+    s.add_argument(
+        "--wire",
+        choices=["auto", "openpi", "starvla"],
+        default="auto",
+        help="message formats answered: auto (openpi observations and StarVLA's {'examples': [...]} "
+        "requests, told apart per request), openpi only, or starvla only (StarVLA's metadata names, "
+        "every reply and error in its form); see plug_vla/serve/starvla.py",
+    )
+    s.add_argument(
+        "--unnorm-key",
+        default=None,
+        help="the statistics name StarVLA clients select (default: the embodiment's registry name)",
     )
     s.add_argument("--max-frame-mb", type=float, default=32.0, help="largest request frame answered (MiB)")
     s.add_argument("--device", default="cpu", help="torch device of the policy (cpu, cuda, cuda:1)")

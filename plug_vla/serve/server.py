@@ -23,6 +23,14 @@ request gets one error reply and the connection keeps serving. The error reply i
   ``X-Plug-VLA-Errors: msgpack`` or the query ``?errors=msgpack``; :class:`~plug_vla.serve.client.RemotePolicy`
   does. The metadata frame states the format chosen (``error_format``).
 
+StarVLA's message format (:mod:`plug_vla.serve.starvla`: ``{"examples": [...]}`` requests, optionally in
+its ``type`` / ``request_id`` / ``payload`` wrapper; ``{"status", "ok", "data": {"actions": (B, H, D)}}``
+replies) is answered on the same port (``wire="auto"``: per request, by its keys), and the metadata frame
+carries StarVLA's handshake keys (``action_chunk_size`` ...) beside ours. ``wire="starvla"`` sends
+StarVLA's metadata names exactly and answers every frame, undecodable ones too, in its form;
+``wire="openpi"`` refuses StarVLA messages. Once a connection has sent a StarVLA request, its errors
+come in StarVLA's form.
+
 Frames above ``Limits.max_frame_bytes`` get a ``frame_too_large`` reply; frames above
 ``ServerConfig.hard_max_frame_bytes`` are cut off by websockets itself (close code 1009), which ends that
 connection only. Inference runs in one worker thread per server (one request at a time per model), so the
@@ -51,11 +59,13 @@ import numpy as np
 import websockets
 from websockets.asyncio.server import Request, Response, Server, ServerConnection, serve
 
+from plug_vla.serve import starvla
 from plug_vla.serve.protocol import DEFAULT_LIMITS, Limits, ProtocolError, packb, unpackb
 
 log = logging.getLogger(__name__)
 
 ErrorFormat = Literal["auto", "text", "msgpack"]
+WireFormat = Literal["auto", "openpi", "starvla"]
 ERROR_HEADER = "X-Plug-VLA-Errors"
 PROTOCOL_VERSION = 1
 
@@ -107,6 +117,9 @@ class ServerConfig:
     hard_max_frame_bytes: int | None = None  # websockets' max_size; default 2x limits.max_frame_bytes
     torch_threads: int | None = None  # torch intra-op threads of the inference worker
     log_requests: bool = True
+    wire: WireFormat = "auto"  # which message formats are answered (module docstring)
+    unnorm_key: str | None = None  # StarVLA's statistics name for this policy (default: the embodiment's)
+    ckpt_path: str | None = None  # the policy directory, for StarVLA's metadata
 
 
 def resolve_aliases(
@@ -339,6 +352,11 @@ class PolicyServer:
         )
         self.spec = ObservationSpec(emb, self.aliases, self.config)
         self.metadata = describe(policy, self.aliases, self.config, safety_factory is not None)
+        self.unnorm_key = starvla.unnorm_key_of(policy, self.config.unnorm_key)
+        if self.config.wire != "openpi":
+            full = self.config.wire == "starvla"
+            sv = starvla.metadata(policy, self.config.ckpt_path, self.unnorm_key, full=full)
+            self.metadata = {**sv, **{k: v for k, v in self.metadata.items() if full is False or k not in sv}}
         self._executor = ThreadPoolExecutor(
             1, thread_name_prefix="plug-vla-infer", initializer=self._init_worker
         )
@@ -427,13 +445,14 @@ class PolicyServer:
         await ws.send(packb({**self.metadata, "error_format": fmt}))
         prev_total: float | None = None
         n = 0
+        conn = {"starvla": self.config.wire == "starvla"}  # errors in StarVLA's form once it spoke it
         try:
             async for message in ws:
                 n += 1
                 t0 = time.perf_counter()
                 try:
-                    reply, timing = await self._answer(message, action_filter)
-                    if prev_total is not None:
+                    reply, timing = await self._answer(message, action_filter, conn)
+                    if prev_total is not None and "server_timing" in reply:
                         reply["server_timing"]["prev_total_ms"] = prev_total
                     await ws.send(packb(reply))
                     prev_total = (time.perf_counter() - t0) * 1000
@@ -449,14 +468,19 @@ class PolicyServer:
                         )
                 except ProtocolError as e:
                     log.warning("conn %d req %d refused [%s] %s", cid, n, e.type, e)
-                    await self._send_error(ws, fmt, e.type, e.message, e.key)
+                    if conn["starvla"]:
+                        await ws.send(packb(starvla.error_reply("default", str(e), e.type, e.key)))
+                    else:
+                        await self._send_error(ws, fmt, e.type, e.message, e.key)
                 except websockets.ConnectionClosed:
                     raise
                 except Exception as e:  # a policy failure: report it, keep serving
                     log.exception("conn %d req %d: inference failed", cid, n)
-                    await self._send_error(
-                        ws, fmt, "inference_error", f"{type(e).__name__}: {e}"[:2000], None
-                    )
+                    msg = f"{type(e).__name__}: {e}"[:2000]
+                    if conn["starvla"]:
+                        await ws.send(packb(starvla.error_reply("default", msg, "inference_error")))
+                    else:
+                        await self._send_error(ws, fmt, "inference_error", msg, None)
         except websockets.ConnectionClosed as e:
             log.info("conn %d closed abnormally (%s)", cid, e)
         log.info("conn %d closed after %d requests", cid, n)
@@ -475,10 +499,14 @@ class PolicyServer:
             await ws.send(f"plug_vla server error [{kind}]{where} {message}")
 
     async def _answer(
-        self, message: str | bytes, action_filter: ActionFilter | None
+        self, message: str | bytes, action_filter: ActionFilter | None, conn: dict[str, bool] | None = None
     ) -> tuple[dict[str, Any], dict[str, float]]:
         t0 = time.perf_counter()
         obs = unpackb(message, self.config.limits)
+        if self.config.wire == "starvla" or (self.config.wire == "auto" and starvla.is_starvla(obs)):
+            if conn is not None:
+                conn["starvla"] = True
+            return await self._answer_starvla(obs, action_filter, t0)
         raw, prompt = self.spec.prepare(obs)
         decode_ms = (time.perf_counter() - t0) * 1000
         loop = asyncio.get_running_loop()
@@ -490,6 +518,45 @@ class PolicyServer:
         report = getattr(action_filter, "last_report", None)
         if report is not None:
             reply["safety"] = report
+        return reply, timing
+
+    async def _answer_starvla(
+        self, msg: dict[str, Any], action_filter: ActionFilter | None, t0: float
+    ) -> tuple[dict[str, Any], dict[str, float]]:
+        """One StarVLA message -> its reply; a bad request is answered in StarVLA's error form."""
+        rid = "default"
+        try:
+            mtype, rid, payload = starvla.route(msg)
+            if mtype == "ping":
+                return starvla.ping_reply(rid), {
+                    "infer_ms": 0.0,
+                    "decode_ms": (time.perf_counter() - t0) * 1e3,
+                }
+            if mtype not in starvla.INFER_TYPES:
+                reply = starvla.error_reply(
+                    rid, f"Unsupported message type {mtype!r}", "bad_type", "type", "unknown"
+                )
+                return reply, {"infer_ms": 0.0, "decode_ms": 0.0}
+            examples = starvla.check_payload(payload, [self.unnorm_key])
+            items = [starvla.prepare_example(self.spec, ex, i) for i, ex in enumerate(examples)]
+            decode_ms = (time.perf_counter() - t0) * 1000
+            loop = asyncio.get_running_loop()
+            chunks, infer_ms = [], 0.0
+            for raw, prompt in items:  # one chunk per example, in the one inference thread
+                actions, ms = await loop.run_in_executor(
+                    self._executor, self._infer, raw, prompt, action_filter
+                )
+                chunks.append(actions)
+                infer_ms += ms
+        except ProtocolError as e:
+            return starvla.error_reply(rid, str(e), e.type, e.key), {"infer_ms": 0.0, "decode_ms": 0.0}
+        except Exception as e:  # a policy failure: StarVLA's error form with the request's id, keep serving
+            log.exception("StarVLA request %s: inference failed", rid)
+            msg = f"{type(e).__name__}: {e}"[:2000]
+            return starvla.error_reply(rid, msg, "inference_error"), {"infer_ms": 0.0, "decode_ms": 0.0}
+        timing = {"infer_ms": infer_ms, "decode_ms": decode_ms}
+        reply = starvla.ok_reply(rid, np.stack(chunks))
+        reply["server_timing"] = dict(timing)
         return reply, timing
 
     def _infer(
