@@ -18,6 +18,53 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "offline")
 
 
+# -- no silent skips in CI ---------------------------------------------------------------------------
+# A skip because a simulator, a renderer or a client is missing hides an untested feature. Under
+# PLUG_VLA_REQUIRE_ALL=1 (set by .ci/run, after scripts/setup.sh installed all of them) such a skip
+# FAILS, naming what is missing. A skip reason counts as "missing environment" when it starts with
+# MISSING (use ``missing(...)`` for new skips) or names one of ENVIRONMENT_SKIPS (the existing ones).
+MISSING = "missing:"
+ENVIRONMENT_SKIPS = (
+    "mani_skill",
+    "SAPIEN",
+    "rendering",
+    "libero",
+    "openpi",
+    "Python 3.11/3.12",
+    "Mesa",
+)
+
+
+def missing(what: str) -> str:
+    """The reason of a skip caused by a missing simulator / renderer / client (fails in CI)."""
+    return f"{MISSING} {what}"
+
+
+def require_all() -> bool:
+    return os.environ.get("PLUG_VLA_REQUIRE_ALL", "") not in ("", "0")
+
+
+def is_environment_skip(reason: str) -> bool:
+    return reason.strip().startswith(MISSING) or any(k in reason for k in ENVIRONMENT_SKIPS)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):  # type: ignore[no-untyped-def]
+    outcome = yield
+    rep = outcome.get_result()
+    if not (rep.skipped and require_all()) or hasattr(rep, "wasxfail"):
+        return
+    reason = rep.longrepr[2] if isinstance(rep.longrepr, tuple) else str(rep.longrepr)
+    reason = reason.removeprefix("Skipped: ")
+    if is_environment_skip(reason):
+        rep.outcome = "failed"
+        rep.longrepr = (
+            f"PLUG_VLA_REQUIRE_ALL=1: this test would be skipped because something the suite must test is "
+            f"missing: {reason} (scripts/setup.sh installs it; see "
+            f"docs/TESTING.md, 'No silent skips')"
+        )
+
+
 def pip_install_target(target: Path, *projects: Path) -> Path:
     """Really install distributions (with their entry points) into ``target`` with pip."""
     target.mkdir(parents=True, exist_ok=True)
