@@ -126,8 +126,8 @@ def save_and_import(
     Returns (pre, post, our VLAPolicy); ``to_dir`` also writes and reloads our policy directory."""
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
+    from plug_vla.compose.policy import VLAPolicy
     from plug_vla.importers.lerobot_smolvla import convert
-    from plug_vla.policy import VLAPolicy
 
     pre, post = make_smolvla_pre_post_processors(cfg, dataset_stats=synthetic_stats())
     src = work / "lerobot_policy"

@@ -75,14 +75,14 @@ if str(REPO) not in sys.path:  # the device runs the bare working tree (no pip i
     sys.path.insert(0, str(REPO))
 
 from plug_vla.backbones.qwen3_vl import Qwen3VLBackbone  # noqa: E402
-from plug_vla.build import check_shapes, head_spec  # noqa: E402
-from plug_vla.config import bind  # noqa: E402
-from plug_vla.contracts import Features, Observation  # noqa: E402
+from plug_vla.compose.build import check_shapes, head_spec  # noqa: E402
+from plug_vla.compose.policy import VLAPolicy  # noqa: E402
+from plug_vla.core.config import bind  # noqa: E402
+from plug_vla.core.contracts import Features, Observation  # noqa: E402
 from plug_vla.embodiments.libero_franka import LiberoFranka, LiberoFrankaConfig  # noqa: E402
 from plug_vla.heads.fast import FastHead  # noqa: E402
 from plug_vla.heads.gr00t import CategoryLinear, Gr00tHead  # noqa: E402
 from plug_vla.heads.oft import OFTHead  # noqa: E402
-from plug_vla.policy import VLAPolicy  # noqa: E402
 
 SYNC_COUNTED = (
     "static",

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from plug_vla.backbones.timm import TimmBackbone, TimmBackboneConfig
-from plug_vla.contracts import ActionTarget, CameraSpec, Observation, Schema
+from plug_vla.core.contracts import ActionTarget, CameraSpec, Observation, Schema
 from plug_vla.heads.base import HeadSpec
 from plug_vla.heads.oft import OFTHead, OFTHeadConfig
 

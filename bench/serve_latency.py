@@ -23,7 +23,7 @@ import numpy as np
 def tiny_policy_dir(root: Path) -> Path:
     import torch
 
-    from plug_vla.build import build_policy
+    from plug_vla.compose.build import build_policy
 
     torch.manual_seed(0)
     stats = {
@@ -52,7 +52,7 @@ def main() -> None:
 
     import torch
 
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
     from plug_vla.serve.client import RemotePolicy
 
     torch.set_num_threads(args.threads)

@@ -20,7 +20,7 @@ import sys
 import yaml
 
 from plug_vla.data.record import record_dataset
-from plug_vla.evaluate import make_sim
+from plug_vla.evaluation.evaluate import make_sim
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -57,5 +57,5 @@ fi
 # setuptools may leave a *.egg-info in the source tree; first on sys.path when running from the
 # repo root, a stale one would hide entry points added since (the installed dist-info is the truth).
 rm -rf ./*.egg-info plugins/*/*.egg-info
-"$VENV/bin/python" -m plug_vla.setup_env
+"$VENV/bin/python" -m plug_vla.sims.libero_setup
 log "ready: $VENV"

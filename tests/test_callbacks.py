@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from plug_vla.checkpoint import load_checkpoint
+from plug_vla.training.checkpoint import load_checkpoint
 from tests.conftest import REPO
 
 FAST = [

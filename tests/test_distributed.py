@@ -17,9 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from plug_vla.config import ConfigError
-from plug_vla.recipes import compose_recipe, resolve
-from plug_vla.strategies import check_wrapped, make_strategy, strategy_kwargs
+from plug_vla.compose.recipes import compose_recipe, resolve
+from plug_vla.core.config import ConfigError
+from plug_vla.training.strategies import check_wrapped, make_strategy, strategy_kwargs
 from tests.conftest import REPO, run_cli
 
 FAST = [

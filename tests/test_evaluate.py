@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plug_vla.evaluate import Actor, ExpertActor, ZeroActor, format_table, run_episode, success_table
+from plug_vla.evaluation.evaluate import (
+    Actor,
+    ExpertActor,
+    ZeroActor,
+    format_table,
+    run_episode,
+    success_table,
+)
 from plug_vla.sims.mujoco.env import MujocoPickConfig, MujocoPickEnv
 from plug_vla.sims.mujoco.expert import PickExpert
 

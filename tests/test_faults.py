@@ -26,8 +26,14 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from plug_vla.checkpoint import LATEST, DirCheckpointIO, NonFiniteWeightsError, find_resume, load_checkpoint
-from plug_vla.io import FAULT_POINTS, IntegrityError, verify_manifest
+from plug_vla.core.io import FAULT_POINTS, IntegrityError, verify_manifest
+from plug_vla.training.checkpoint import (
+    LATEST,
+    DirCheckpointIO,
+    NonFiniteWeightsError,
+    find_resume,
+    load_checkpoint,
+)
 from tests.conftest import REPO
 
 NAN_STEP = 6
@@ -261,7 +267,7 @@ def test_nonfinite_weights_are_never_written(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(("bad", "match"), [("nan", "contain NaN or Inf"), ("zero", "zero variance")])
 def test_bad_stats_rejected_when_the_policy_is_built(tiny_policy_dir: Path, bad: str, match: str) -> None:
-    from plug_vla.build import build_policy
+    from plug_vla.compose.build import build_policy
     from plug_vla.embodiments.transforms import StatsError
 
     cfg = json.loads((tiny_policy_dir / "config.json").read_text())["recipe"]

@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from plug_vla.kinematics import PANDA_ARM_JOINTS, Kinematics, panda_urdf_path
+from plug_vla.embodiments.kinematics import PANDA_ARM_JOINTS, Kinematics, panda_urdf_path
 
 FRAMES = (
     "panda_link2",
@@ -76,8 +76,8 @@ def test_embodiment_derives_an_eef_state_from_joints() -> None:
     import torch
 
     from plug_vla.embodiments.base import EefFromJoints
+    from plug_vla.embodiments.kinematics import urdf_path
     from plug_vla.embodiments.so100 import SO100
-    from plug_vla.kinematics import urdf_path
 
     arm = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll"]
     cfg = SO100.Config(

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from plug_vla.compose.policy import VLAPolicy
+from plug_vla.core.io import IntegrityError, verify_manifest
 from plug_vla.embodiments.transforms import StatsError
-from plug_vla.io import IntegrityError, verify_manifest
-from plug_vla.policy import VLAPolicy
 from plug_vla.sims.mujoco.env import MujocoPickEnv
 
 

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from plug_vla.recipes import GROUPS, compose_recipe, list_recipes, resolve
+from plug_vla.compose.recipes import GROUPS, compose_recipe, list_recipes, resolve
 from tests.conftest import PLUGINS, run_cli
 
 SITES = {"plug_vla_example": "site_example"}  # plugin project in plugins/ -> its installed-site fixture
@@ -79,7 +79,7 @@ def _composed(name: str, plugin: str | None, site: Path | None, env: dict[str, s
         with _environ(env):
             return resolve(compose_recipe(name))
     code = (
-        "import json; from plug_vla.recipes import compose_recipe, resolve; "
+        "import json; from plug_vla.compose.recipes import compose_recipe, resolve; "
         f"print(json.dumps(resolve(compose_recipe({name!r}))))"
     )
     from tests.conftest import run_py
@@ -128,8 +128,8 @@ def tiny_overrides(cfg: dict[str, Any]) -> list[str]:
 
 def _bound(kind: str, cfg: dict[str, Any]) -> Any:
     """The component's typed config, or None for a plugin component this process has not installed."""
-    from plug_vla.build import select
-    from plug_vla.registry import REGISTRIES
+    from plug_vla.compose.build import select
+    from plug_vla.core.registry import REGISTRIES
 
     if cfg[kind]["name"] not in REGISTRIES[kind + "s"]:
         return None
@@ -137,8 +137,8 @@ def _bound(kind: str, cfg: dict[str, Any]) -> Any:
 
 
 def _embodiment(cfg: dict[str, Any], shapes: dict[str, list[int]] | None = None) -> Any:
-    from plug_vla.build import select
-    from plug_vla.registry import EMBODIMENTS
+    from plug_vla.compose.build import select
+    from plug_vla.core.registry import EMBODIMENTS
 
     node = dict(cfg["embodiment"])
     if shapes is not None:
@@ -250,7 +250,7 @@ def test_validate(name: str, plugin: str | None, request: pytest.FixtureRequest,
         assert r.returncode == 0, r.stderr
         lines = r.stdout.splitlines()
     else:
-        from plug_vla.build import validate_recipe
+        from plug_vla.compose.build import validate_recipe
 
         with _environ(env, cwd=tmp_path):  # relative recipe paths (demo/pick's outputs/...) find nothing
             lines = validate_recipe(resolve(compose_recipe(name)))
@@ -411,7 +411,7 @@ def test_epoch_based_schedule_spans_the_whole_run(tiny_demo_dataset: Path, tmp_p
 
 def test_a_copied_recipe_still_finds_what_it_inherits(tmp_path: Path) -> None:
     """`plug-vla cp` of a variant: its defaults (/libero/er15_oft, the shared groups) still resolve."""
-    from plug_vla.recipes import copy_recipe
+    from plug_vla.compose.recipes import copy_recipe
 
     dest = copy_recipe("libero/er15_fast", tmp_path)
     cfg = resolve(compose_recipe(str(dest), ["head.vocab_size=512"]))

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from plug_vla.registry import HEADS, Registry, UnknownComponentError
+from plug_vla.core.registry import HEADS, Registry, UnknownComponentError
 from tests.conftest import run_cli, run_py
 
 
@@ -22,7 +22,7 @@ def test_lookup_loads_only_the_entry_asked_for(site_broken: Path, tmp_path: Path
     code = textwrap.dedent(
         """
         import sys
-        from plug_vla.registry import HEADS
+        from plug_vla.core.registry import HEADS
         HEADS.get("oft")
         loaded = sorted(m for m in sys.modules if m.startswith(("plug_vla.heads.", "good_extra", "broken_plugin")))
         print(loaded)
@@ -45,19 +45,21 @@ def test_unknown_name_lists_names_and_did_you_mean() -> None:
 
 
 def test_unknown_kind() -> None:
-    from plug_vla.registry import registry
+    from plug_vla.core.registry import registry
 
     with pytest.raises(UnknownComponentError, match="Did you mean 'heads'"):
         registry("hedas")
 
 
 def test_duplicate_name_names_both_distributions(site_dup: Path) -> None:
-    r = run_py("from plug_vla.registry import HEADS\nHEADS.get('oft')", site=site_dup)
+    r = run_py("from plug_vla.core.registry import HEADS\nHEADS.get('oft')", site=site_dup)
     assert r.returncode != 0
     assert "more than one distribution" in r.stderr
     assert "plug-vla 0.1.0" in r.stderr and "plug-vla-test-dup-oft 0.0.1" in r.stderr
     # other names keep working
-    r = run_py("from plug_vla.registry import HEADS\nprint(HEADS.get('pooled_mlp').__name__)", site=site_dup)
+    r = run_py(
+        "from plug_vla.core.registry import HEADS\nprint(HEADS.get('pooled_mlp').__name__)", site=site_dup
+    )
     assert r.returncode == 0, r.stderr
     assert "PooledMLPHead" in r.stdout
 
@@ -69,7 +71,7 @@ def test_broken_plugin_is_reported_and_isolated(site_broken: Path) -> None:
     assert "plug-vla-test-broken" in line and "BROKEN" in line and "not_installed_anywhere" in line
     assert "good_head" in r.stdout and "oft" in r.stdout
     r = run_py(
-        "from plug_vla.registry import HEADS, PluginLoadError\n"
+        "from plug_vla.core.registry import HEADS, PluginLoadError\n"
         "print(HEADS.get('oft').__name__)\n"
         "try:\n    HEADS.get('broken_head')\nexcept PluginLoadError as e:\n    print('ERR', e)\n",
         site=site_broken,
@@ -86,7 +88,7 @@ def test_strict_mode_fails_on_broken_plugin(site_broken: Path) -> None:
     r = run_cli("--strict-plugins", "list", "heads", site=site_broken)
     assert r.returncode == 2
     r = run_py(
-        "from plug_vla.registry import HEADS\nHEADS.get('oft')",
+        "from plug_vla.core.registry import HEADS\nHEADS.get('oft')",
         site=site_broken,
         env={"PLUG_VLA_STRICT_PLUGINS": "1"},
     )

@@ -7,8 +7,8 @@ import logging
 import numpy as np
 import pytest
 
-from plug_vla.kinematics import Kinematics
-from plug_vla.safety import SafetyConfig, SafetyError, SafetyFilter
+from plug_vla.embodiments.kinematics import Kinematics
+from plug_vla.serve.safety import SafetyConfig, SafetyError, SafetyFilter
 
 HOME = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 
@@ -40,7 +40,7 @@ def test_nonfinite_is_rejected_and_the_last_safe_command_held(bad, caplog) -> No
     assert ok.accepted
     cmd = np.r_[HOME, 0.5]
     cmd[3] = bad
-    with caplog.at_level(logging.WARNING, logger="plug_vla.safety"):
+    with caplog.at_level(logging.WARNING, logger="plug_vla.serve.safety"):
         res = f.filter(cmd, now=0.2)
     assert res.rejected and np.isfinite(res.action).all()
     np.testing.assert_array_equal(res.action, ok.action)  # held, not clamped to a limit

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from plug_vla.evaluate import EpisodeRecord, format_suite_table, save_records, suite_table
+from plug_vla.evaluation.evaluate import EpisodeRecord, format_suite_table, save_records, suite_table
 
 
 def _rec(actor: str, task: int, ok: bool, episode: int, suite: str = "libero_goal") -> EpisodeRecord:

@@ -38,7 +38,7 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 from plug_vla.accel import kernels as K
 from plug_vla.accel.kernels import apply_rope, rms
 from plug_vla.backbones.hf_vlm import resize_images
-from plug_vla.contracts import ContractError
+from plug_vla.core.contracts import ContractError
 from plug_vla.heads.flow import time_code
 
 # ---------------------------------------------------------------------------------------------

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from plug_vla.contracts import Features, Observation, Schema
+from plug_vla.core.contracts import Features, Observation, Schema
 
 
 @dataclass(frozen=True)
@@ -98,7 +98,7 @@ class Backbone(nn.Module):
     def vlm_loss(self, images: Tensor, prompts: list[str], answers: list[str]) -> Tensor:
         """Next-token cross-entropy on ``answers`` given one image and a prompt each (VLM co-training,
         ``data.vlm``). Only backbones with a causal language model implement it."""
-        from plug_vla.config import ConfigError
+        from plug_vla.core.config import ConfigError
 
         raise ConfigError(
             f"backbone {type(self).__name__} has no causal language model to co-train on image+text data "

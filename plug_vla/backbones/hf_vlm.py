@@ -34,9 +34,9 @@ from torch import Tensor, nn
 
 from plug_vla.backbones.base import Backbone, Preprocessing
 from plug_vla.backbones.lm import HFLanguageModel, PrefixCache
-from plug_vla.config import ConfigError
-from plug_vla.contracts import ContractError, Features, Observation, Schema
-from plug_vla.registry import did_you_mean
+from plug_vla.core.config import ConfigError
+from plug_vla.core.contracts import ContractError, Features, Observation, Schema
+from plug_vla.core.registry import did_you_mean
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 if TYPE_CHECKING:
     from plug_vla.backbones.hf_vlm import HFVLMBackbone
-    from plug_vla.contracts import Observation
+    from plug_vla.core.contracts import Observation
 
 
 @dataclass(frozen=True)

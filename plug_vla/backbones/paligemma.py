@@ -19,7 +19,7 @@ from plug_vla.backbones.hf_vlm import (
     preset_param_counts_for,
     standin_tokenizer,
 )
-from plug_vla.config import ConfigError
+from plug_vla.core.config import ConfigError
 
 PRESETS: dict[str, dict[str, Any]] = {
     # Tiny random-init architecture for tests: 2 LLM layers, hidden 64, 16 px images -> 16 tokens.

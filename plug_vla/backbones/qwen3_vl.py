@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from plug_vla.backbones.hf_vlm import _KV_RECORD, preset_param_counts_for
 from plug_vla.backbones.lm import HFLanguageModel, PrefixCache
 from plug_vla.backbones.qwen_vl_common import QWEN3_VL_CHAT_TEMPLATE, QwenVLBackbone, patch_rows
-from plug_vla.contracts import Features, Observation
+from plug_vla.core.contracts import Features, Observation
 
 # Architecture values from the published config.json files; parameter counts from the published
 # safetensors metadata (huggingface.co/api/models/<id>: safetensors.total), which the meta-device

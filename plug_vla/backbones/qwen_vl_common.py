@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from plug_vla.backbones.hf_vlm import HFVLMBackbone, check_divisible, standin_tokenizer
-from plug_vla.config import ConfigError
+from plug_vla.core.config import ConfigError
 
 
 def patchify(pixels: Tensor, patch: int, merge: int, temporal: int) -> tuple[Tensor, Tensor]:

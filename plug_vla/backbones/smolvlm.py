@@ -38,8 +38,8 @@ from plug_vla.backbones.hf_vlm import (
     preset_param_counts_for,
     standin_tokenizer,
 )
-from plug_vla.config import ConfigError
-from plug_vla.contracts import ContractError
+from plug_vla.core.config import ConfigError
+from plug_vla.core.contracts import ContractError
 
 # transformers' SmolVLM DEFAULT_CHAT_TEMPLATE, the chat template SmolVLM2 checkpoints publish.
 SMOLVLM_CHAT_TEMPLATE = (

@@ -28,7 +28,7 @@ from torch import Tensor, nn
 from transformers import BertConfig, BertModel, PreTrainedTokenizerFast
 
 from plug_vla.backbones.base import Backbone, Preprocessing
-from plug_vla.contracts import Features, Observation, Schema
+from plug_vla.core.contracts import Features, Observation, Schema
 
 SPECIAL_TOKENS: tuple[str, ...] = ("[PAD]", "[UNK]", "[CLS]", "[SEP]")
 # Words every instruction vocabulary starts with, so an unseen colour/object at deploy time is

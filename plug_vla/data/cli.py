@@ -15,13 +15,13 @@ def _embodiment(args: argparse.Namespace) -> Any:
     """``--embodiment NAME [key=value ...]``: a registered embodiment with a typed config."""
     if not args.embodiment:
         if args.overrides:
-            from plug_vla.config import ConfigError
+            from plug_vla.core.config import ConfigError
 
             raise ConfigError("embodiment config overrides given without --embodiment NAME")
         return None
-    from plug_vla.build import select
-    from plug_vla.cli import _kv
-    from plug_vla.registry import EMBODIMENTS
+    from plug_vla.cli.main import _kv
+    from plug_vla.compose.build import select
+    from plug_vla.core.registry import EMBODIMENTS
 
     sel = select("embodiment", EMBODIMENTS, {"name": args.embodiment, **_kv(args.overrides)})
     return sel.cls(sel.config)

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler, Sampler
 
-from plug_vla.contracts import ContractError
+from plug_vla.core.contracts import ContractError
 from plug_vla.data.stats import episodes_of, model_space_stats, vector_columns
 from plug_vla.embodiments.base import Embodiment
 

@@ -190,7 +190,7 @@ def _row_lengths(col: pa.ChunkedArray) -> np.ndarray:
 def _resolve(embodiment: Embodiment | str | None) -> Embodiment | None:
     if embodiment is None or isinstance(embodiment, Embodiment):
         return embodiment
-    from plug_vla.registry import EMBODIMENTS
+    from plug_vla.core.registry import EMBODIMENTS
 
     cls = EMBODIMENTS.get(embodiment)
     return cls(cls.Config())

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from plug_vla.contracts import ActionChunk, ActionTarget, CameraSpec, ContractError, Observation, Schema
+from plug_vla.core.contracts import ActionChunk, ActionTarget, CameraSpec, ContractError, Observation, Schema
 from plug_vla.embodiments.transforms import (
     ROT_DIMS,
     Normalizer,
@@ -565,7 +565,7 @@ class JointSpaceEmbodiment(Embodiment):
             return {}
         kin = getattr(self, "_kin", None)
         if kin is None:
-            from plug_vla.kinematics import Kinematics, urdf_path
+            from plug_vla.embodiments.kinematics import Kinematics, urdf_path
 
             kin = self._kin = Kinematics(urdf_path(e.urdf), e.frame, e.joint_names)
         dims = list(e.joint_dims) if e.joint_dims is not None else list(range(kin.dof))
@@ -620,14 +620,14 @@ NORM_ALIASES: dict[str, str] = {
 
 def camera_keys(items: Sequence[Mapping[str, Any]], where: str = "cameras") -> list[CameraKey]:
     """Camera declarations from plain data (YAML); unknown fields name the entry and the field."""
-    from plug_vla.config import bind
+    from plug_vla.core.config import bind
 
     return [bind(CameraKey, c, where=f"{where}[{i}]") for i, c in enumerate(items)]
 
 
 def vector_keys(items: Sequence[Mapping[str, Any]], where: str = "keys") -> list[VectorKey]:
     """Vector declarations from plain data; ``norm: "0/100"`` (GalaxeaVLA style) means fixed range 0..100."""
-    from plug_vla.config import ConfigError, bind
+    from plug_vla.core.config import ConfigError, bind
 
     out = []
     for i, v in enumerate(items):

@@ -27,7 +27,7 @@ from typing import Any
 
 import yaml
 
-from plug_vla.config import ConfigError
+from plug_vla.core.config import ConfigError
 from plug_vla.embodiments.base import (
     CameraKey,
     DeclaredConfig,

@@ -9,7 +9,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor, nn
 
-from plug_vla.contracts import ActionChunk, ActionTarget, Features, HeadLoss, Observation
+from plug_vla.core.contracts import ActionChunk, ActionTarget, Features, HeadLoss, Observation
 
 
 @dataclass(frozen=True)

@@ -19,11 +19,11 @@ import numpy as np
 
 def chunks_for_recipe(cfg: dict[str, Any]) -> tuple[Any, Any]:
     """(normalized action chunks (N, H, D), bound head config) of a resolved recipe's training split."""
-    from plug_vla.build import select
-    from plug_vla.config import ConfigError, bind
+    from plug_vla.compose.build import select
+    from plug_vla.core.config import ConfigError, bind
+    from plug_vla.core.registry import EMBODIMENTS, HEADS
     from plug_vla.data.datamodule import DataConfig, VLADataModule
-    from plug_vla.registry import EMBODIMENTS, HEADS
-    from plug_vla.train import normalized_action_chunks, preflight
+    from plug_vla.training.train import normalized_action_chunks, preflight
 
     data_node = dict(cfg.get("data") or {})
     data_node["cache_decoded"] = False  # vector columns only: no frame is decoded
@@ -76,9 +76,9 @@ def fit_report(tok: Any, chunks: Any) -> dict[str, Any]:
 
 
 def cmd_tokenizer_fit(args: argparse.Namespace) -> int:
+    from plug_vla.compose.recipes import compose_recipe, resolve
     from plug_vla.heads.fast import FastConfig
     from plug_vla.heads.fast_tokenizer import FastTokenizer
-    from plug_vla.recipes import compose_recipe, resolve
 
     cfg = resolve(compose_recipe(args.recipe, args.overrides))
     chunks, head_sel = chunks_for_recipe(cfg)

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from plug_vla.contracts import ActionChunk, ActionTarget, ContractError, Features, HeadLoss, Observation
+from plug_vla.core.contracts import ActionChunk, ActionTarget, ContractError, Features, HeadLoss, Observation
 from plug_vla.heads.base import Head, HeadSpec
 from plug_vla.heads.blocks import MLP, Attention, KVProjection, apply_preset
 from plug_vla.heads.fast_tokenizer import FastTokenizer, fit_tokenizer
@@ -121,7 +121,7 @@ class HFCausalLMHandle:
 PRESETS: dict[str, dict[str, Any]] = {
     # tests: small decoder, the smallest BPE that still merges (256 byte symbols + 64 merges)
     "tiny": {"horizon": 8, "vocab_size": 320, "width": 32, "depth": 2, "heads": 2},
-    # README demo on a 2-core CPU (recipes/head/fast.yaml): a small own decoder
+    # README demo on a 2-core CPU (plug_vla/recipes/head/fast.yaml): a small own decoder
     "demo": {"vocab_size": 1024, "width": 128, "depth": 2, "heads": 4},
     # own decoder over a vision-only backbone
     "base": {"horizon": 10, "vocab_size": 1024, "width": 512, "depth": 6, "heads": 8},

@@ -46,7 +46,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from plug_vla.contracts import ActionChunk, ActionTarget, ContractError, Features, HeadLoss, Observation
+from plug_vla.core.contracts import ActionChunk, ActionTarget, ContractError, Features, HeadLoss, Observation
 from plug_vla.heads.base import Head, HeadSpec, masked_mean
 from plug_vla.heads.blocks import (
     MLP,
@@ -60,7 +60,7 @@ from plug_vla.heads.blocks import (
 
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {"horizon": 8, "width": 32, "depth": 2, "heads": 2, "head_dim": 16, "mlp_dim": 64},
-    # README demo on a 2-core CPU (recipes/head/flow.yaml): about OFT's demo size
+    # README demo on a 2-core CPU (plug_vla/recipes/head/flow.yaml): about OFT's demo size
     "demo": {"width": 128, "depth": 4, "heads": 4, "head_dim": 32, "mlp_dim": 512},
     # GalaxeaVLA G0Tiny: SmolVLM2-500M backbone, 720-wide 16-layer expert, 32-step chunks, 10 steps
     "g0tiny": {

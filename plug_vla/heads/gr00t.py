@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from plug_vla.contracts import ActionChunk, ActionTarget, ContractError, Features, HeadLoss, Observation
+from plug_vla.core.contracts import ActionChunk, ActionTarget, ContractError, Features, HeadLoss, Observation
 from plug_vla.heads.base import Head, HeadSpec, masked_mean
 from plug_vla.heads.blocks import (
     MLP,
@@ -38,7 +38,7 @@ from plug_vla.heads.blocks import (
 
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {"horizon": 8, "heads": 2, "head_dim": 16, "depth": 2, "hidden": 32, "num_embodiments": 4},
-    # README demo on a 2-core CPU (recipes/head/gr00t.yaml): 128 wide, 4 blocks
+    # README demo on a 2-core CPU (plug_vla/recipes/head/gr00t.yaml): 128 wide, 4 blocks
     "demo": {"heads": 4, "head_dim": 32, "depth": 4, "hidden": 256, "num_embodiments": 4},
     # GR00T N1.5: 16 DiT blocks, 32 heads x 48 = 1536 wide, 16-step chunks
     "n1_5": {"horizon": 16, "heads": 32, "head_dim": 48, "depth": 16, "hidden": 1024, "num_embodiments": 32},

@@ -17,7 +17,7 @@ from typing import Any, ClassVar, Literal
 import torch
 from torch import Tensor, nn
 
-from plug_vla.contracts import ActionChunk, ActionTarget, Features, HeadLoss, Observation
+from plug_vla.core.contracts import ActionChunk, ActionTarget, Features, HeadLoss, Observation
 from plug_vla.heads.base import Head, HeadSpec, masked_mean
 from plug_vla.heads.blocks import apply_preset
 

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file
 
-from plug_vla.config import ConfigError
+from plug_vla.core.config import ConfigError
 
 LEROBOT_NORMS = {"MEAN_STD": "mean_std", "MIN_MAX": "min_max", "QUANTILES": "q01_q99", "IDENTITY": "identity"}
 STAT_FIELDS = {"mean_std": ("mean", "std"), "min_max": ("min", "max"), "q01_q99": ("q01", "q99")}
@@ -262,7 +262,7 @@ def import_smolvla(
 
 def convert(src: str | Path, *, vlm: str | Path | None = None) -> Any:
     """The ``VLAPolicy`` equivalent to the lerobot SmolVLA policy directory ``src`` (not saved)."""
-    from plug_vla.build import build_policy
+    from plug_vla.compose.build import build_policy
 
     src = Path(src)
     cfg = read_config(src)

@@ -15,7 +15,7 @@ API_KEY_ENV = "PLUG_VLA_API_KEY"
 
 
 def _aliases(items: list[str]) -> dict[str, str]:
-    from plug_vla.config import ConfigError
+    from plug_vla.core.config import ConfigError
 
     out = {}
     for it in items:
@@ -29,7 +29,7 @@ def _aliases(items: list[str]) -> dict[str, str]:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
     from plug_vla.serve.protocol import Limits
     from plug_vla.serve.safety_hook import load_safety
     from plug_vla.serve.server import PolicyServer, ServerConfig

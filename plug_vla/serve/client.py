@@ -1,6 +1,6 @@
 """``RemotePolicy``: a policy served by ``plug-vla serve`` (or any openpi-protocol server), used in process.
 
-It has what :class:`plug_vla.evaluate.PolicyActor` touches on a ``VLAPolicy`` (``predict_action``,
+It has what :class:`plug_vla.evaluation.evaluate.PolicyActor` touches on a ``VLAPolicy`` (``predict_action``,
 ``embodiment.cameras()``, ``head.horizon``), so evaluation runs unchanged against a server:
 ``plug-vla eval <policy_dir> ... --server ws://host:port``. The metadata frame is checked against the
 local embodiment when one is given (the wrong policy behind a port is an error, not silent garbage), and
@@ -171,7 +171,7 @@ class RemotePolicy:
                 time.sleep(self.retry_wait * (2**attempt))
 
     def _check(self, emb: Any) -> None:
-        from plug_vla.contracts import ContractError
+        from plug_vla.core.contracts import ContractError
 
         m = self.metadata
         mine = {

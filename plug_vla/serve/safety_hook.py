@@ -1,10 +1,10 @@
-"""``plug_vla.safety.SafetyFilter`` applied to served action chunks: ``--safety CONFIG``.
+"""``plug_vla.serve.safety.SafetyFilter`` applied to served action chunks: ``--safety CONFIG``.
 
-CONFIG is a YAML / JSON mapping of :class:`plug_vla.safety.SafetyConfig` fields (``dim`` defaults to the
+CONFIG is a YAML / JSON mapping of :class:`plug_vla.serve.safety.SafetyConfig` fields (``dim`` defaults to the
 policy's raw action dim), optionally nested under ``safety:``, plus two server-side keys:
 
 - ``fk: panda``: forward kinematics for a workspace box on joint commands
-  (``plug_vla.kinematics.Kinematics.panda().fk``).
+  (``plug_vla.embodiments.kinematics.Kinematics.panda().fk``).
 - ``executed_steps: K``: how many actions of each chunk the client executes before it asks again
   (its replan interval; default: the whole chunk). The filter limits every step against the one before
   it, as executed; the next chunk's first step is then limited against step K of this one, the last
@@ -40,7 +40,7 @@ class ChunkSafety:
         self.last_report: dict[str, Any] | None = None
 
     def __call__(self, actions: np.ndarray, raw_obs: Mapping[str, np.ndarray]) -> np.ndarray:
-        from plug_vla.safety import SafetyError
+        from plug_vla.serve.safety import SafetyError
 
         try:
             results = self.filter.filter_chunk(np.asarray(actions, dtype=np.float64))
@@ -64,7 +64,7 @@ class ChunkSafety:
 
 def read_safety_spec(spec: str) -> dict[str, Any]:
     """``default`` or a YAML / JSON file -> the mapping of config fields (plus server keys)."""
-    from plug_vla.config import ConfigError
+    from plug_vla.core.config import ConfigError
 
     if spec == "default":
         return {}
@@ -89,8 +89,8 @@ def read_safety_spec(spec: str) -> dict[str, Any]:
 
 def safety_factory(node: Mapping[str, Any], action_dim: int) -> Callable[[], ChunkSafety]:
     """Bind the config now (a typo fails at startup) and return a factory of per-connection filters."""
-    from plug_vla.config import ConfigError, bind
-    from plug_vla.safety import SafetyConfig, SafetyFilter
+    from plug_vla.core.config import ConfigError, bind
+    from plug_vla.serve.safety import SafetyConfig, SafetyFilter
 
     node = dict(node)
     fk_name = node.pop("fk", None)
@@ -103,7 +103,7 @@ def safety_factory(node: Mapping[str, Any], action_dim: int) -> Callable[[], Chu
     if fk_name is not None:
         if fk_name != "panda":
             raise ConfigError(f"safety.fk: {fk_name!r} unknown (known: panda)")
-        from plug_vla.kinematics import Kinematics
+        from plug_vla.embodiments.kinematics import Kinematics
 
         fk = Kinematics.panda().fk
     if executed is not None and (isinstance(executed, bool) or not isinstance(executed, int) or executed < 1):

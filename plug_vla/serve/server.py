@@ -94,7 +94,7 @@ PROMPT_KEYS: tuple[str, ...] = ("prompt", "instruction", "task")
 class ActionFilter(Protocol):
     """What the server applies to every predicted chunk, in the worker thread, before the output check.
 
-    ``plug_vla.serve.safety_hook.ChunkSafety`` adapts ``plug_vla.safety.SafetyFilter`` to it. A filter
+    ``plug_vla.serve.safety_hook.ChunkSafety`` adapts ``plug_vla.serve.safety.SafetyFilter`` to it. A filter
     may raise ProtocolError to refuse the chunk, and may expose ``last_report`` (a plain dict), which
     the reply carries under ``safety``.
     """
@@ -144,7 +144,7 @@ def resolve_aliases(
                 out[wire] = state[0]
     for wire, key in (extra or {}).items():
         if key not in known:
-            from plug_vla.config import ConfigError
+            from plug_vla.core.config import ConfigError
 
             raise ConfigError(
                 f"serve alias {wire!r} -> {key!r}: not a camera or state key of the embodiment "
@@ -563,7 +563,7 @@ class PolicyServer:
         self, raw: dict[str, np.ndarray], prompt: str, action_filter: ActionFilter | None
     ) -> tuple[np.ndarray, float]:
         """Runs in the worker thread: the model, then the safety filter, then an output check."""
-        from plug_vla.contracts import ContractError
+        from plug_vla.core.contracts import ContractError
 
         t0 = time.perf_counter()
         try:

@@ -28,7 +28,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from plug_vla.config import ConfigError
+from plug_vla.core.config import ConfigError
 from plug_vla.sims.base import SimEnv, StepInfo, TaskSpec
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the mujoco import
@@ -61,9 +61,9 @@ def ensure_libero_config() -> Path:
     """Point LIBERO at a config file before its first import, so it never asks on stdin.
 
     A user's own ``LIBERO_CONFIG_PATH`` wins when it holds a ``config.yaml``; otherwise ours
-    (written by ``plug_vla.setup_env``, which this runs if needed) is used.
+    (written by ``plug_vla.sims.libero_setup``, which this runs if needed) is used.
     """
-    from plug_vla.setup_env import libero_config_dir, setup_libero
+    from plug_vla.sims.libero_setup import libero_config_dir, setup_libero
 
     own = os.environ.get("LIBERO_CONFIG_PATH")
     if own and (Path(own) / "config.yaml").is_file():

@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from plug_vla.config import ConfigError
+from plug_vla.core.config import ConfigError
 from plug_vla.embodiments.maniskill_panda import ACTION_DIM, GOAL_DIM, STATE_DIM
 from plug_vla.sims.base import SimEnv, StepInfo, TaskSpec
 

@@ -15,10 +15,10 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from plug_vla.backbones.base import Backbone
-from plug_vla.build import head_spec
-from plug_vla.config import bind
-from plug_vla.contracts import ActionTarget, ContractError, Features
-from plug_vla.registry import BACKBONES, HEADS
+from plug_vla.compose.build import head_spec
+from plug_vla.core.config import bind
+from plug_vla.core.contracts import ActionTarget, ContractError, Features
+from plug_vla.core.registry import BACKBONES, HEADS
 from tests.backbones.vlm_util import IMAGE_SIZE, observation, schema
 
 NAMES = BACKBONES.names()

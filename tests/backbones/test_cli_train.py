@@ -19,9 +19,9 @@ import pytest
 import torch
 
 from plug_vla.cli import main
-from plug_vla.contracts import Observation
-from plug_vla.policy import VLAPolicy
-from plug_vla.registry import BACKBONES
+from plug_vla.compose.policy import VLAPolicy
+from plug_vla.core.contracts import Observation
+from plug_vla.core.registry import BACKBONES
 
 CASES = [(b, h) for b in BACKBONES.names() for h in ("oft", "flow")]
 

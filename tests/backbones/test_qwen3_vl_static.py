@@ -8,8 +8,8 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from plug_vla.backbones.qwen3_vl import Qwen3VLBackbone, vision_block
-from plug_vla.config import bind
-from plug_vla.contracts import CameraSpec, Observation, Schema
+from plug_vla.core.config import bind
+from plug_vla.core.contracts import CameraSpec, Observation, Schema
 
 SCHEMA = Schema(
     cameras=(

@@ -11,9 +11,9 @@ import timm
 import torch
 
 from plug_vla.backbones.timm import TimmBackbone, TimmBackboneConfig, random_shift, split_words
-from plug_vla.config import bind
-from plug_vla.contracts import CameraSpec, Features, Observation, Schema
-from plug_vla.registry import BACKBONES
+from plug_vla.core.config import bind
+from plug_vla.core.contracts import CameraSpec, Features, Observation, Schema
+from plug_vla.core.registry import BACKBONES
 
 CAMS = ("front", "wrist")
 SCHEMA = Schema(

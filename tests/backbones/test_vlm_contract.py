@@ -8,10 +8,10 @@ import pytest
 import torch
 from transformers import DynamicCache
 
-from plug_vla.config import ConfigError, bind
-from plug_vla.contracts import ContractError, Features
+from plug_vla.core.config import ConfigError, bind
+from plug_vla.core.contracts import ContractError, Features
+from plug_vla.core.registry import BACKBONES
 from plug_vla.heads.fast import FastLM
-from plug_vla.registry import BACKBONES
 from tests.backbones.vlm_util import IMAGE_SIZE, observation, schema, vlm_names
 
 NAMES = vlm_names()

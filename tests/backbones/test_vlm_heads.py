@@ -7,10 +7,10 @@ import warnings
 import pytest
 import torch
 
-from plug_vla.config import bind
-from plug_vla.contracts import ActionTarget
+from plug_vla.core.config import bind
+from plug_vla.core.contracts import ActionTarget
+from plug_vla.core.registry import BACKBONES, HEADS
 from plug_vla.heads.base import HeadSpec
-from plug_vla.registry import BACKBONES, HEADS
 from tests.backbones.vlm_util import IMAGE_SIZE, observation, schema, vlm_names
 
 NAMES = vlm_names()

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from plug_vla.backbones.qwen_vl_common import mrope_positions, patchify
-from plug_vla.registry import BACKBONES
+from plug_vla.core.registry import BACKBONES
 from tests.backbones.vlm_util import tiny_hf_model, vlm_names
 
 NAMES = vlm_names()

@@ -8,8 +8,8 @@ import shutil
 import pytest
 import torch
 
-from plug_vla.config import bind
-from plug_vla.registry import BACKBONES
+from plug_vla.core.config import bind
+from plug_vla.core.registry import BACKBONES
 from tests.backbones.vlm_util import (
     IMAGE_SIZE,
     observation,

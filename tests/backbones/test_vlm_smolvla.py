@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from plug_vla.backbones.smolvlm import SmolVLMBackbone
-from plug_vla.config import bind
+from plug_vla.core.config import bind
 from tests.backbones.vlm_util import IMAGE_SIZE, observation, save_tiny_pretrained, schema
 
 

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 from plug_vla.backbones.hf_vlm import CLIP_MEAN, CLIP_STD, HFVLMBackbone
-from plug_vla.contracts import CameraSpec, Observation, Schema
-from plug_vla.registry import BACKBONES
+from plug_vla.core.contracts import CameraSpec, Observation, Schema
+from plug_vla.core.registry import BACKBONES
 
 # tiny-preset camera sizes that keep each image a handful of tokens
 IMAGE_SIZE = {"qwen3_vl": 16, "qwen2_5_vl": 16, "smolvlm": 32, "paligemma": 16}

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from plug_vla.build import build_policy
-from plug_vla.config import ConfigError
+from plug_vla.compose.build import build_policy
+from plug_vla.core.config import ConfigError
+from plug_vla.core.registry import BACKBONES
 from plug_vla.data.datamodule import VLMCotrainConfig, llava_rows, split_cotrain_batch
-from plug_vla.registry import BACKBONES
 
 from .conftest import TINY, libero
 from .test_datamodule import H, dm_for
@@ -83,7 +83,7 @@ def test_training_step_adds_scaled_vlm_loss(libero_root: Path, tmp_path: Path) -
 def test_vlm_loss_equals_transformers_labels_loss() -> None:
     """Our tokens, pixels and positions through transformers' own loss: answer tokens only."""
     from plug_vla.backbones.qwen_vl_common import patchify
-    from plug_vla.contracts import Observation
+    from plug_vla.core.contracts import Observation
     from tests.backbones.vlm_util import schema
 
     torch.manual_seed(0)

@@ -12,7 +12,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from plug_vla.contracts import ActionChunk
+from plug_vla.core.contracts import ActionChunk
 from plug_vla.data.record import RecordReport, record_dataset, rollout_expert
 from plug_vla.embodiments.demo_arm import DemoArm
 from plug_vla.sims.mujoco.env import MujocoPickConfig, MujocoPickEnv

@@ -91,7 +91,7 @@ FAULTS = [
 
 
 def _cfg(root: Path, runs: Path) -> dict:
-    from plug_vla.recipes import compose_recipe, resolve
+    from plug_vla.compose.recipes import compose_recipe, resolve
 
     return resolve(
         compose_recipe(
@@ -111,7 +111,7 @@ def _cfg(root: Path, runs: Path) -> dict:
 def test_fault_stops_training_naming_key_and_episodes(
     inject, problem, episodes, tiny_demo_dataset: Path, tmp_path: Path
 ) -> None:
-    from plug_vla.train import train
+    from plug_vla.training.train import train
 
     root = faults.copy(tiny_demo_dataset, tmp_path / "ds")
     inject(root)

@@ -8,8 +8,8 @@ from typing import Any
 
 import pytest
 
+from plug_vla.core.registry import EMBODIMENTS
 from plug_vla.embodiments.base import Embodiment
-from plug_vla.registry import EMBODIMENTS
 
 # registered embodiments that need a simulator's data (their own tests cover them) or a spec
 SKIP = {"demo_arm", "maniskill_panda", "custom"}

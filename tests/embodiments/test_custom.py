@@ -10,11 +10,11 @@ import pytest
 import torch
 from torch.utils.data import default_collate
 
-from plug_vla.config import ConfigError, bind
-from plug_vla.contracts import ActionChunk
+from plug_vla.core.config import ConfigError, bind
+from plug_vla.core.contracts import ActionChunk
+from plug_vla.core.registry import EMBODIMENTS
 from plug_vla.data.stats import model_space_stats
 from plug_vla.embodiments.base import _vec
-from plug_vla.registry import EMBODIMENTS
 
 SPEC = textwrap.dedent("""
     name: yaml_arm

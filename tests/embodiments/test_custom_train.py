@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plug_vla.config import bind
-from plug_vla.registry import EMBODIMENTS
+from plug_vla.core.config import bind
+from plug_vla.core.registry import EMBODIMENTS
 from tests.conftest import run_cli
 
 from .test_custom import SPEC
@@ -18,8 +18,8 @@ from .test_custom import SPEC
 def test_yaml_robot_trains_two_steps_through_the_cli(tmp_path: Path) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from plug_vla.compose.policy import VLAPolicy
     from plug_vla.data.synthetic import write_synthetic_dataset
-    from plug_vla.policy import VLAPolicy
 
     spec = tmp_path / "yaml_arm.yaml"
     spec.write_text(SPEC)

@@ -12,10 +12,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from plug_vla.config import bind
-from plug_vla.contracts import ActionTarget, Features, Observation
+from plug_vla.core.config import bind
+from plug_vla.core.contracts import ActionTarget, Features, Observation
+from plug_vla.core.registry import HEADS
 from plug_vla.heads.base import Head, HeadSpec
-from plug_vla.registry import HEADS
 
 # 2 backbone layers exposing K/V with 2 heads x 8 dims (kv width 16), 32-wide tokens
 SPEC = HeadSpec(

@@ -12,7 +12,7 @@ import math
 import pytest
 import torch
 
-from plug_vla.contracts import ActionTarget, Features
+from plug_vla.core.contracts import ActionTarget, Features
 from plug_vla.heads.base import HeadSpec
 from plug_vla.heads.chunking import (
     ChunkExecutor,

@@ -7,9 +7,9 @@ import importlib
 import pytest
 import torch
 
-from plug_vla.contracts import ActionChunk, HeadLoss
+from plug_vla.core.contracts import ActionChunk, HeadLoss
+from plug_vla.core.registry import HEADS
 from plug_vla.heads.base import Head
-from plug_vla.registry import HEADS
 from tests.heads.kit import SPEC, build_head, gen, make_features, make_obs, make_target
 
 NAMES = HEADS.names()

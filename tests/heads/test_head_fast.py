@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from plug_vla.config import bind
-from plug_vla.contracts import Features
+from plug_vla.core.config import bind
+from plug_vla.core.contracts import Features
 from plug_vla.heads.base import HeadSpec
 from plug_vla.heads.fast import FastHead, FastLM, HFCausalLMHandle
 from plug_vla.heads.fast_tokenizer import FastTokenizer, dct_matrix, fit_tokenizer

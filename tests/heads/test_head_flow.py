@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from plug_vla.contracts import ContractError
+from plug_vla.core.contracts import ContractError
 from plug_vla.heads.base import HeadSpec
 from plug_vla.heads.flow import FlowHead
 from tests.heads.kit import SPEC, build_head, gen, make_features, make_obs, make_target
@@ -98,7 +98,7 @@ def test_inpainting_pins_weighted_steps_and_is_a_no_op_at_zero_weight() -> None:
 
 
 def test_presets_build_the_published_sizes() -> None:
-    from plug_vla.config import bind
+    from plug_vla.core.config import bind
 
     cfg = bind(FlowHead.Config, {"preset": "g0tiny"})
     assert (cfg.width, cfg.depth, cfg.horizon, cfg.num_steps, cfg.attend) == (720, 16, 32, 10, "layer_kv")

@@ -8,7 +8,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from plug_vla.contracts import ContractError
+from plug_vla.core.contracts import ContractError
 from plug_vla.heads.gr00t import Gr00tHead
 from tests.heads.kit import SPEC, build_head, gen, make_features, make_obs, make_target
 

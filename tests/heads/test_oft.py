@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from plug_vla.backbones.timm import TimmBackbone, TimmBackboneConfig
-from plug_vla.config import bind
-from plug_vla.contracts import ActionChunk, ActionTarget, CameraSpec, Features, Observation, Schema
+from plug_vla.core.config import bind
+from plug_vla.core.contracts import ActionChunk, ActionTarget, CameraSpec, Features, Observation, Schema
 from plug_vla.heads.base import HeadSpec
 from plug_vla.heads.oft import OFTHead, OFTHeadConfig
 from tests.heads.kit import SPEC, make_features, make_obs, make_target

@@ -12,9 +12,9 @@ import pytest
 import torch
 from torch import nn
 
-from plug_vla.build import build_policy
-from plug_vla.contracts import Observation
-from plug_vla.recipes import compose_recipe, resolve
+from plug_vla.compose.build import build_policy
+from plug_vla.compose.recipes import compose_recipe, resolve
+from plug_vla.core.contracts import Observation
 
 CASES = [
     ("timm", "flow", []),

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from plug_vla.config import ConfigError
+from plug_vla.core.config import ConfigError
 from tests.backbones.vlm_util import save_tiny_pretrained
 from tests.conftest import run_cli
 
@@ -118,7 +118,7 @@ def lerobot_batch(s: dict[str, Any], tasks: list[str]) -> dict[str, Any]:
 
 def test_imported_policy_predicts_lerobots_chunks(lerobot_policy: dict[str, Any], imported: Path) -> None:
     from plug_vla.accel.smolvla import SmolVLAEngine
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
 
     lr, pre, post = lerobot_policy["policy"], lerobot_policy["pre"], lerobot_policy["post"]
     ours = VLAPolicy.from_dir(imported)
@@ -163,9 +163,9 @@ def test_imported_policy_trains_on_lerobots_loss_and_gradients(
 ) -> None:
     """Same batch, noise and time: the loss and the gradients of the trained parameters agree."""
     from plug_vla.accel.smolvla import SmolVLAEngine
-    from plug_vla.contracts import ActionTarget
+    from plug_vla.compose.policy import VLAPolicy
+    from plug_vla.core.contracts import ActionTarget
     from plug_vla.heads.base import masked_mean
-    from plug_vla.policy import VLAPolicy
 
     lr, pre = lerobot_policy["policy"], lerobot_policy["pre"]
     ours = VLAPolicy.from_dir(imported)
@@ -267,7 +267,7 @@ def test_engine_chunk_makes_no_host_copies(imported: Path) -> None:
     from torch.utils._python_dispatch import TorchDispatchMode
 
     from plug_vla.accel.smolvla import SmolVLAEngine
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
 
     engine = SmolVLAEngine(VLAPolicy.from_dir(imported), dtype=torch.float32)
     s = sample(30)
@@ -295,7 +295,7 @@ def test_engine_two_part_chunk_computes_the_same_chunk(imported: Path) -> None:
     from types import SimpleNamespace
 
     from plug_vla.accel.smolvla import ChunkGraphs, SmolVLAEngine
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
 
     ours = VLAPolicy.from_dir(imported)
     whole, parts = SmolVLAEngine(ours, dtype=torch.float32), SmolVLAEngine(ours, dtype=torch.float32)
@@ -318,7 +318,7 @@ def test_engine_stage_scope_computes_the_same_chunk(imported: Path) -> None:
     full-graph trace (``aot_eager``: the tracing and autograd split inductor would get, without
     compiling kernels) to float32 rounding."""
     from plug_vla.accel.smolvla import SmolVLAEngine
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
 
     ours = VLAPolicy.from_dir(imported)
     s = sample(40)
@@ -346,7 +346,7 @@ def test_engine_expert_attention_backend_is_a_compiled_constant(imported: Path) 
     same chunk through the math kernel, traced whole by dynamo with the choice inside the graph;
     an unknown backend is refused by name."""
     from plug_vla.accel.smolvla import SmolVLAEngine
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
 
     ours = VLAPolicy.from_dir(imported)
     s = sample(41)
@@ -369,8 +369,8 @@ def test_engine_expert_kernels_compute_the_same_chunk(imported: Path) -> None:
     grouped K/V, the (B, P) mask), with ``llm_kernels`` too, also traced whole by dynamo with the
     custom ops in the graph; refused for training and beside ``expert_attention``."""
     from plug_vla.accel.smolvla import SmolVLAEngine
-    from plug_vla.contracts import ContractError
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
+    from plug_vla.core.contracts import ContractError
 
     ours = VLAPolicy.from_dir(imported)
     s = sample(42)
@@ -404,7 +404,7 @@ def test_engine_training_step_is_capturable_and_packs_frozen_weights_once(import
     from torch.utils._python_dispatch import TorchDispatchMode
 
     from plug_vla.accel.smolvla import SmolVLAEngine
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
 
     ours = VLAPolicy.from_dir(imported)
     for n, p in ours.named_parameters():

@@ -69,7 +69,7 @@ def tiny_policy_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real registry-built policy (timm tiny + oft tiny on demo_arm at 32 px), saved as a policy directory."""
     import torch
 
-    from plug_vla.build import build_policy
+    from plug_vla.compose.build import build_policy
 
     torch.manual_seed(0)
     policy = build_policy(TINY_RECIPE, stats=synthetic_stats())
@@ -80,7 +80,7 @@ def tiny_policy_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def tiny_policy(tiny_policy_dir: Path) -> Any:
     import torch
 
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
 
     torch.set_num_threads(1)
     return VLAPolicy.from_dir(tiny_policy_dir)

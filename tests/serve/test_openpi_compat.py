@@ -85,7 +85,7 @@ print("OURS_DECODED_BY_OPENPI", ok, ours["s"], type(ours["s"]).__name__)
 def test_openpi_websocket_client_against_plug_vla_serve(
     serve_process: ServeProcess, openpi_python: Path, served_policy_dir: Path, tmp_path: Path
 ) -> None:
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
 
     local = VLAPolicy.from_dir(served_policy_dir)
     obs = make_obs(local.embodiment, np.random.default_rng(11))
@@ -141,7 +141,7 @@ def test_codec_interop_with_openpi_msgpack_numpy(openpi_python: Path, tmp_path: 
 def local_policy(served_policy_dir: Path) -> Any:
     import torch
 
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
 
     torch.set_num_threads(1)
     return VLAPolicy.from_dir(served_policy_dir)
@@ -173,7 +173,7 @@ def _sim_node(policy: Any) -> dict[str, Any]:
 
 def test_parity_per_step_in_closed_loop(serve_process: ServeProcess, local_policy: Any) -> None:
     """PolicyActor (unchanged) drives the server exactly as it drives the in-process policy, step by step."""
-    from plug_vla.evaluate import PolicyActor, make_sim, run_episode
+    from plug_vla.evaluation.evaluate import PolicyActor, make_sim, run_episode
     from plug_vla.serve.client import RemotePolicy
 
     class Recording(PolicyActor):

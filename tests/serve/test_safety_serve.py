@@ -1,4 +1,4 @@
-"""plug_vla.safety.SafetyFilter inside the server: bounds hold, chunks chain through the executed step."""
+"""plug_vla.serve.safety.SafetyFilter inside the server: bounds hold, chunks chain through the executed step."""
 
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def safe_server(tiny_policy: Any) -> Iterator[ServerThread]:
 def test_served_chunks_obey_the_filter_and_match_it_in_process(
     safe_server: ServerThread, tiny_policy: Any
 ) -> None:
-    from plug_vla.safety import SafetyConfig, SafetyFilter
+    from plug_vla.serve.safety import SafetyConfig, SafetyFilter
 
     rng = np.random.default_rng(9)
     observations = [make_obs(tiny_policy.embodiment, rng) for _ in range(4)]
@@ -121,7 +121,7 @@ class _FirstNaN(_NaNPolicy):
 
 
 def test_safety_config_errors_name_the_key(tiny_policy: Any, tmp_path: Path) -> None:
-    from plug_vla.config import ConfigError
+    from plug_vla.core.config import ConfigError
 
     with pytest.raises(ConfigError, match="lowr: unknown key for SafetyConfig"):
         safety_factory({"lowr": [0, 0, 0, 0]}, 4)

@@ -230,8 +230,8 @@ def test_aliases_and_nested_keys_give_the_same_actions(
 
 
 def test_resolve_aliases_follow_the_embodiment_declaration() -> None:
-    from plug_vla.config import ConfigError
-    from plug_vla.registry import EMBODIMENTS
+    from plug_vla.core.config import ConfigError
+    from plug_vla.core.registry import EMBODIMENTS
 
     cls = EMBODIMENTS.get("libero_franka")
     emb = cls(cls.Config())
@@ -364,8 +364,8 @@ def test_concurrent_connections_are_all_served(server: ServerThread, obs: dict, 
 
 
 def test_remote_policy_errors_and_embodiment_check(server: ServerThread, obs: dict) -> None:
-    from plug_vla.contracts import ContractError
-    from plug_vla.registry import EMBODIMENTS
+    from plug_vla.core.contracts import ContractError
+    from plug_vla.core.registry import EMBODIMENTS
 
     with RemotePolicy(server.url) as r:  # no local embodiment: built from the metadata
         assert [c.key for c in r.embodiment.cameras()] == [FRONT, WRIST]

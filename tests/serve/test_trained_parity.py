@@ -43,7 +43,7 @@ def trained_server(demo_policy_dir: Path) -> Iterator[ServeProcess]:
 def trained_policy(demo_policy_dir: Path) -> Any:
     import torch
 
-    from plug_vla.policy import VLAPolicy
+    from plug_vla.compose.policy import VLAPolicy
 
     torch.set_num_threads(1)  # as the server (--torch-threads 1): the same kernels, the same sums
     return VLAPolicy.from_dir(demo_policy_dir)
@@ -65,7 +65,7 @@ def _sim_node(policy: Any) -> dict[str, Any]:
 
 def _play(policy: Any, sim_node: dict[str, Any], replan: int) -> list[tuple[Any, np.ndarray]]:
     """EPISODES episodes as ``plug-vla eval`` schedules them (seed0 + i, tasks in turn), actions recorded."""
-    from plug_vla.evaluate import PolicyActor, make_sim, run_episode
+    from plug_vla.evaluation.evaluate import PolicyActor, make_sim, run_episode
 
     class Recording(PolicyActor):
         def act(self, env: Any, obs: dict[str, Any]) -> np.ndarray:
@@ -113,7 +113,7 @@ def test_trained_policy_reaches_the_success_bar_and_reads_the_instruction(
 ) -> None:
     """Success on half the seeds, and far less when told the scene's other cube: a policy blind to
     the instruction picks either cube, so it scores about the same both ways (38-50% each)."""
-    from plug_vla.evaluate import build_actor, make_sim, run_episode
+    from plug_vla.evaluation.evaluate import build_actor, make_sim, run_episode
 
     wins = sum(rec.success for rec, _ in in_process)
     env = make_sim(_sim_node(trained_policy))
@@ -146,7 +146,7 @@ def test_plug_vla_eval_full_episodes_through_the_server(
     tmp_path: Path,
 ) -> None:
     """The CLI path (simulator in the eval process, policy in the server): full episodes, same outcomes."""
-    from plug_vla.evaluate import make_sim
+    from plug_vla.evaluation.evaluate import make_sim
 
     env = make_sim(_sim_node(trained_policy))
     cap = env.tasks()[0].max_steps

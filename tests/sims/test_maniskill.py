@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import torch
 
-from plug_vla.evaluate import build_actor, run_episode
-from plug_vla.registry import EMBODIMENTS, SIMS
+from plug_vla.core.registry import EMBODIMENTS, SIMS
+from plug_vla.evaluation.evaluate import build_actor, run_episode
 from tests.conftest import run_cli
 
 

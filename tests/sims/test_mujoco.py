@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plug_vla.registry import EMBODIMENTS, SIMS
+from plug_vla.core.registry import EMBODIMENTS, SIMS
 from plug_vla.sims.mujoco.env import MujocoPickConfig, MujocoPickEnv
 from plug_vla.sims.mujoco.expert import ExpertStyle, PickExpert
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from plug_vla.contracts import ActionChunk, ActionTarget, Features, HeadLoss, Observation
+from plug_vla.core.contracts import ActionChunk, ActionTarget, Features, HeadLoss, Observation
 from plug_vla.heads.base import Head, HeadSpec, masked_mean
 
 

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from plug_vla.config import ConfigError, bind, to_dict
-from plug_vla.contracts import ContractError, Schema
+from plug_vla.core.config import ConfigError, bind, to_dict
+from plug_vla.core.contracts import ContractError, Schema
+from plug_vla.core.registry import BACKBONES, EMBODIMENTS, HEADS, Registry
 from plug_vla.heads.base import HeadSpec
-from plug_vla.registry import BACKBONES, EMBODIMENTS, HEADS, Registry
 
 
 @dataclass(frozen=True)
@@ -121,7 +121,7 @@ def build_components(
 
 def build_policy(cfg: Mapping[str, Any], stats: Mapping[str, Any] | None = None) -> Any:
     """A resolved recipe (backbone/head/embodiment/optim nodes) -> VLAPolicy."""
-    from plug_vla.policy import OptimConfig, PolicyMeta, VLAPolicy
+    from plug_vla.compose.policy import OptimConfig, PolicyMeta, VLAPolicy
 
     cfg = _plain(cfg)
     backbone, head, embodiment = build_components(
@@ -147,9 +147,9 @@ def validate_recipe(cfg: Mapping[str, Any]) -> list[str]:
         lines.append(
             f"{kind:<11} {sel.name:<18} {entry.dist} {entry.version}  {type(sel.config).__name__} ok"
         )
-    from plug_vla.policy import OptimConfig
-    from plug_vla.strategies import make_strategy, strategy_kwargs
-    from plug_vla.train import SECTIONS, missing_inputs
+    from plug_vla.compose.policy import OptimConfig
+    from plug_vla.training.strategies import make_strategy, strategy_kwargs
+    from plug_vla.training.train import SECTIONS, missing_inputs
 
     bind(OptimConfig, cfg.get("optim") or {}, where="optim")
     lines.append("optim       bound ok")
@@ -163,7 +163,7 @@ def validate_recipe(cfg: Mapping[str, Any]) -> list[str]:
             f"strategy    {name:<18} {type(built).__name__} ({', '.join(sorted(kw)) or 'defaults'}) ok"
         )
     if cfg.get("sim"):
-        from plug_vla.registry import SIMS
+        from plug_vla.core.registry import SIMS
 
         sim = select("sim", SIMS, cfg["sim"])
         lines.append(f"sim         {sim.name:<18} {type(sim.config).__name__} ok")

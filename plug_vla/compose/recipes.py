@@ -16,8 +16,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from plug_vla.config import ConfigError
-from plug_vla.registry import RECIPES, REGISTRIES, did_you_mean
+from plug_vla.core.config import ConfigError
+from plug_vla.core.registry import RECIPES, REGISTRIES, did_you_mean
 
 GROUPS = ("backbone", "head", "embodiment", "trainer", "sim", "data")
 SELECTORS = {"backbone": "backbones", "head": "heads", "embodiment": "embodiments", "sim": "sims"}

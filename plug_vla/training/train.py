@@ -17,9 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from plug_vla.config import ConfigError, bind
+from plug_vla.core.config import ConfigError, bind
 from plug_vla.data.datamodule import DataConfig
-from plug_vla.strategies import check_wrapped, make_strategy
+from plug_vla.training.strategies import check_wrapped, make_strategy
 
 log = logging.getLogger(__name__)
 
@@ -157,7 +157,7 @@ def preflight(data: DataConfig, embodiment: Any) -> None:
     """Dataset keys and shapes against the embodiment's declaration, from metadata only (no decoding)."""
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
-    from plug_vla.contracts import ContractError
+    from plug_vla.core.contracts import ContractError
 
     for spec in data.datasets:
         root = Path(spec.root)
@@ -213,10 +213,10 @@ KNOWN_KEYS = (
 
 def prepare(cfg: dict[str, Any]) -> Prepared:
     """Everything that can fail on user input, with no files written."""
-    from plug_vla.build import build_policy, select
+    from plug_vla.compose.build import build_policy, select
+    from plug_vla.core.registry import REGISTRIES, did_you_mean
     from plug_vla.data.datamodule import VLADataModule
     from plug_vla.data.validate import check_datasets
-    from plug_vla.registry import REGISTRIES, did_you_mean
 
     for k in cfg:
         if k not in KNOWN_KEYS:
@@ -349,8 +349,8 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
     from lightning.pytorch.callbacks import LearningRateMonitor
     from lightning.pytorch.loggers import CSVLogger
 
-    from plug_vla.callbacks import SimEvalCallback, StepLog
-    from plug_vla.checkpoint import AtomicCheckpoint, DirCheckpointIO, find_resume
+    from plug_vla.training.callbacks import SimEvalCallback, StepLog
+    from plug_vla.training.checkpoint import AtomicCheckpoint, DirCheckpointIO, find_resume
 
     p = prepare(cfg)
     if p.run.threads:

@@ -4,7 +4,7 @@ A checkpoint is a directory ``checkpoints/step{N:07d}/``: ``model.safetensors`` 
 ``trainer_state.pt`` (optimizer, LR scheduler, loop progress, callback, datamodule and data-loader
 states, RNG states; plain tensors and containers, read back with ``torch.load(weights_only=True)``)
 and a sha256 ``manifest.json``. It is written into a temporary sibling, fsynced and renamed
-(``plug_vla.io.atomic_dir``); only then does ``checkpoints/latest`` move to it. A crash anywhere
+(``plug_vla.core.io.atomic_dir``); only then does ``checkpoints/latest`` move to it. A crash anywhere
 leaves ``latest`` naming a complete, verified checkpoint; ``find_resume`` ignores and reports
 everything else.
 """
@@ -26,7 +26,7 @@ from lightning.fabric.plugins import CheckpointIO
 from lightning.pytorch.callbacks import Checkpoint
 from safetensors.torch import load_file, save_file
 
-from plug_vla.io import (
+from plug_vla.core.io import (
     TMP_PREFIX,
     IntegrityError,
     atomic_dir,
@@ -299,7 +299,7 @@ class AtomicCheckpoint(Checkpoint):
             fault_point("before_latest")
             atomic_write_text(self.dirpath / LATEST, path.name + "\n")
             self._prune(keep_also=path)
-        trainer.strategy.barrier("plug_vla.checkpoint")
+        trainer.strategy.barrier("plug_vla.training.checkpoint")
         self.last_saved = step
         return path
 

@@ -16,7 +16,7 @@ from typing import Any
 import lightning as L
 import numpy as np
 
-from plug_vla.evaluate import Job, run_jobs, success_table
+from plug_vla.evaluation.evaluate import Job, run_jobs, success_table
 
 log = logging.getLogger(__name__)
 
@@ -171,7 +171,7 @@ class StepLog(L.Callback):
                     len(lines) - len(kept),
                     step,
                 )
-            from plug_vla.io import atomic_write_text
+            from plug_vla.core.io import atomic_write_text
 
             atomic_write_text(self.path, "".join(ln + "\n" for ln in kept))
 

@@ -52,7 +52,7 @@ def _log(msg: str) -> None:
 
 def record(cfg: DemoConfig, sim_node: dict[str, Any]) -> Path:
     from plug_vla.data.record import record_dataset
-    from plug_vla.evaluate import make_sim
+    from plug_vla.evaluation.evaluate import make_sim
 
     root = Path(cfg.out) / "dataset"
     if cfg.reuse_dataset and (root / "meta" / "info.json").exists():
@@ -121,9 +121,9 @@ def plot(run_dir: Path, table: dict[str, Any], out: Path) -> Path | None:
 
 
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
-    from plug_vla.evaluate import Job, format_table, run_jobs, save_records, success_table
-    from plug_vla.recipes import compose_recipe, resolve
-    from plug_vla.train import train
+    from plug_vla.compose.recipes import compose_recipe, resolve
+    from plug_vla.evaluation.evaluate import Job, format_table, run_jobs, save_records, success_table
+    from plug_vla.training.train import train
 
     t0 = time.perf_counter()
     out = Path(cfg.out)
@@ -150,7 +150,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     policy_dir = result["policy_dir"]
 
     n_tasks = 2
-    from plug_vla.evaluate import make_sim
+    from plug_vla.evaluation.evaluate import make_sim
 
     env = make_sim(sim_node)
     n_tasks = len(env.tasks())

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from plug_vla.config import bind
-from plug_vla.registry import SIMS
+from plug_vla.core.config import bind
+from plug_vla.core.registry import SIMS
 from plug_vla.sims.base import SimEnv, StepInfo
 
 log = logging.getLogger(__name__)
@@ -259,7 +259,7 @@ def build_actor(kind: str, policy: Any, env: SimEnv, replan_every: int | None) -
     if kind == "expert":
         return ExpertActor()
     if kind == "zero":
-        from plug_vla.registry import EMBODIMENTS
+        from plug_vla.core.registry import EMBODIMENTS
 
         emb = EMBODIMENTS.get(env.embodiment)
         # the simulator's own no-op wins (LIBERO's keeps the gripper open: [0]*6 + [-1])
@@ -310,7 +310,7 @@ def _worker(args: tuple[str | None, dict, list[Job], int | None, Any]) -> list[E
     torch.set_num_threads(1)
     policy = None
     if policy_dir is not None:
-        from plug_vla.policy import VLAPolicy
+        from plug_vla.compose.policy import VLAPolicy
 
         policy = VLAPolicy.from_dir(policy_dir)
     return _run_jobs(policy, sim_node, jobs, replan_every, progress=queue.put if queue is not None else None)

@@ -8,7 +8,7 @@ import typing
 from collections.abc import Mapping
 from typing import Any
 
-from plug_vla.registry import did_you_mean
+from plug_vla.core.registry import did_you_mean
 
 
 class ConfigError(ValueError):

@@ -85,7 +85,7 @@ class SafetyFilter:
     """Stateful filter: ``reset(current_command)`` once, then ``filter`` each command, ``tick`` each cycle.
 
     fk: ``q -> (pos (3,), rot)`` for joint commands checked against the workspace box, e.g.
-    ``plug_vla.kinematics.Kinematics.panda().fk``.
+    ``plug_vla.embodiments.kinematics.Kinematics.panda().fk``.
     """
 
     def __init__(

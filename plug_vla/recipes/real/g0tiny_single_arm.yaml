@@ -3,7 +3,7 @@
 #
 # Everything but the embodiment and the data is real/g0tiny_r1pro (seeds/001: "The cleaner option
 # is to create a new data config ... and explicitly define your own shape_meta, camera keys, action
-# keys"). The robot is declared in YAML: recipes/embodiment/single_arm.yaml (front_rgb + wrist_rgb,
+# keys"). The robot is declared in YAML: plug_vla/recipes/embodiment/single_arm.yaml (front_rgb + wrist_rgb,
 # arm_joint 7 + gripper 1, action_size 32, obs_size 1).
 defaults:
   - /real/g0tiny_r1pro

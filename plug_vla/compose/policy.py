@@ -23,10 +23,10 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor
 
 from plug_vla.backbones.base import Backbone
-from plug_vla.contracts import ActionChunk, ActionTarget, Observation
+from plug_vla.core.contracts import ActionChunk, ActionTarget, Observation
+from plug_vla.core.io import IntegrityError, atomic_dir, verify_manifest
 from plug_vla.embodiments.base import Embodiment
 from plug_vla.heads.base import Head
-from plug_vla.io import IntegrityError, atomic_dir, verify_manifest
 
 log = logging.getLogger(__name__)
 
@@ -235,9 +235,9 @@ class VLAPolicy(L.LightningModule):
         """Write the policy directory atomically (temp sibling, fsync, manifest, rename).
 
         ``state``: the full weights when this module's own ``state_dict`` would be a shard (FSDP
-        gathers them on every rank first; see ``plug_vla.train.full_state_for_policy``)."""
+        gathers them on every rank first; see ``plug_vla.training.train.full_state_for_policy``)."""
         if self.meta is None:
-            raise ValueError("policy has no PolicyMeta (build it with plug_vla.build.build_policy)")
+            raise ValueError("policy has no PolicyMeta (build it with plug_vla.compose.build.build_policy)")
         state = state if state is not None else self.state_dict()
         state = {k: v.detach().cpu().contiguous() for k, v in state.items()}
         bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
@@ -266,7 +266,7 @@ class VLAPolicy(L.LightningModule):
     @classmethod
     def from_dir(cls, path: str | Path, map_location: str = "cpu", verify: bool = True) -> VLAPolicy:
         """Load a policy directory; the manifest is verified before any weight is read."""
-        from plug_vla.build import build_components
+        from plug_vla.compose.build import build_components
 
         path = Path(path)
         if not (path / "config.json").exists():

@@ -31,9 +31,9 @@ def predict_frames(
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from plug_vla.contracts import ActionChunk
+    from plug_vla.compose.policy import VLAPolicy
+    from plug_vla.core.contracts import ActionChunk
     from plug_vla.data.datamodule import FrameSource
-    from plug_vla.policy import VLAPolicy
 
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
@@ -44,7 +44,7 @@ def predict_frames(
     meta = LeRobotDatasetMetadata(repo_id, root=str(root))
     missing = [k for k in emb.dataset_keys() if k not in meta.features]
     if missing:
-        from plug_vla.contracts import ContractError
+        from plug_vla.core.contracts import ContractError
 
         raise ContractError(
             f"predict: dataset {root} lacks keys {missing} of the policy's embodiment {emb.name}"

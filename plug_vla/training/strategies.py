@@ -26,8 +26,8 @@ from typing import Any
 
 from torch import nn
 
-from plug_vla.config import ConfigError
-from plug_vla.registry import did_you_mean
+from plug_vla.core.config import ConfigError
+from plug_vla.core.registry import did_you_mean
 
 CLASSES = {"ddp": "DDPStrategy", "fsdp": "FSDPStrategy", "deepspeed": "DeepSpeedStrategy"}
 CLASS_KEYS = ("auto_wrap", "activation_checkpointing")

@@ -31,11 +31,11 @@ USER_ERRORS: tuple[type[BaseException], ...] = ()
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from plug_vla.config import ConfigError
-    from plug_vla.contracts import ContractError
+    from plug_vla.core.config import ConfigError
+    from plug_vla.core.contracts import ContractError
+    from plug_vla.core.io import IntegrityError
+    from plug_vla.core.registry import RegistryError
     from plug_vla.embodiments.transforms import StatsError
-    from plug_vla.io import IntegrityError
-    from plug_vla.registry import RegistryError
 
     errs: list[type[BaseException]] = [
         ConfigError,
@@ -62,7 +62,7 @@ def _kv(items: Sequence[str]) -> dict[str, Any]:
     for it in items:
         k, eq, v = it.partition("=")
         if not eq:
-            from plug_vla.config import ConfigError
+            from plug_vla.core.config import ConfigError
 
             raise ConfigError(f"argument {it!r}: expected key=value")
         out[k] = yaml.safe_load(v)
@@ -73,7 +73,7 @@ def _kv(items: Sequence[str]) -> dict[str, Any]:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    from plug_vla.registry import KINDS, REGISTRIES
+    from plug_vla.core.registry import KINDS, REGISTRIES
 
     kinds = [args.kind] if args.kind else list(KINDS)
     if args.kind == "recipes":
@@ -97,7 +97,7 @@ def cmd_list(args: argparse.Namespace) -> int:
             print("  (none)")
     if broken:
         print(f"\n{len(broken)} broken plugin(s) reported above; everything else works.", file=sys.stderr)
-        from plug_vla.registry import strict_mode
+        from plug_vla.core.registry import strict_mode
 
         if strict_mode():
             k, e = broken[0]
@@ -109,7 +109,7 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_recipes(args: argparse.Namespace) -> int:
-    from plug_vla.recipes import list_recipes
+    from plug_vla.compose.recipes import list_recipes
 
     for r in list_recipes():
         print(f"  {r.name:<28} {r.dist:<16} {r.summary}")
@@ -117,7 +117,7 @@ def cmd_recipes(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from plug_vla.registry import REGISTRIES
+    from plug_vla.core.registry import REGISTRIES
 
     kind = args.kind if args.kind.endswith("s") else args.kind + "s"
     reg = REGISTRIES[kind]
@@ -150,8 +150,8 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from plug_vla.build import validate_recipe
-    from plug_vla.recipes import compose_recipe, resolve
+    from plug_vla.compose.build import validate_recipe
+    from plug_vla.compose.recipes import compose_recipe, resolve
 
     cfg = resolve(compose_recipe(args.recipe, args.overrides))
     for line in validate_recipe(cfg):
@@ -161,7 +161,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_cp(args: argparse.Namespace) -> int:
-    from plug_vla.recipes import copy_recipe
+    from plug_vla.compose.recipes import copy_recipe
 
     dest = copy_recipe(args.recipe, Path(args.dest))
     print(f"copied {args.recipe} -> {dest}  (train it with: plug-vla train {dest})")
@@ -172,8 +172,8 @@ def cmd_cp(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from plug_vla.recipes import compose_recipe, resolve
-    from plug_vla.train import train
+    from plug_vla.compose.recipes import compose_recipe, resolve
+    from plug_vla.training.train import train
 
     cfg = resolve(compose_recipe(args.recipe, args.overrides))
     result = train(cfg)
@@ -185,8 +185,8 @@ EVAL_KEYS = {"sim", "episodes", "workers", "seed", "out", "replan_every", "video
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from plug_vla.config import ConfigError
-    from plug_vla.evaluate import (
+    from plug_vla.core.config import ConfigError
+    from plug_vla.evaluation.evaluate import (
         Job,
         format_suite_table,
         format_table,
@@ -215,7 +215,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     policy = None
     recipe_sim: dict[str, Any] = {}
     if policy_dir is not None:
-        from plug_vla.policy import VLAPolicy
+        from plug_vla.compose.policy import VLAPolicy
 
         policy = VLAPolicy.from_dir(policy_dir)
         recipe_sim = dict(policy.meta.recipe.get("sim") or {}) if policy.meta else {}
@@ -293,7 +293,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from plug_vla.demo import DemoConfig, run_demo
+    from plug_vla.cli.demo import DemoConfig, run_demo
 
     cfg = DemoConfig(
         out=args.out,
@@ -371,7 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.set_defaults(fn=cmd_eval)
 
-    from plug_vla.demo import DemoConfig  # light: the heavy imports live inside run_demo
+    from plug_vla.cli.demo import DemoConfig  # light: the heavy imports live inside run_demo
 
     s = sub.add_parser(
         "demo", help="README's main job: record expert data in MuJoCo, train, evaluate, report"
@@ -402,7 +402,7 @@ def _extra_commands() -> list[Any]:
         ("plug_vla.heads.cli", "add_parser"),
         ("plug_vla.serve.cli", "add_parser"),
         ("plug_vla.importers.cli", "add_parser"),
-        ("plug_vla.predict", "add_parser"),
+        ("plug_vla.evaluation.predict", "add_parser"),
     ):
         try:
             m = __import__(mod, fromlist=[attr])
@@ -433,7 +433,3 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"error: {e}", file=sys.stderr)
         return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

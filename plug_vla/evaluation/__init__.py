@@ -1,0 +1,2 @@
+"""Evaluation: closed-loop rollouts in the simulators (``evaluate``) and offline predictions on
+dataset frames (``predict``)."""
