@@ -14,12 +14,18 @@ with chunked policies):
 
 ``delay`` models inference latency in this synchronous loop: the ``delay`` actions after a replan
 still come from the old chunk (they would run while the robot waits), in replan and rtc modes.
+
+``ChunkExecution`` is the one typed option every command reads (``eval.chunking`` in a recipe,
+``chunking.mode=ensemble`` on the ``plug-vla eval`` line, the demo's evaluation); ``executor()``
+turns it into a ``ChunkExecutor`` over any predictor, so the commands cannot disagree on what a
+mode means.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -29,6 +35,7 @@ from torch import Tensor
 # predict(obs, prefix_actions (B, H, D) | None, prefix_weights (H,) | None) -> chunk (B, H, D)
 Predictor = Callable[[Any, Tensor | None, Tensor | None], Tensor]
 Schedule = Literal["exp", "linear", "ones"]
+Mode = Literal["replan", "ensemble", "rtc"]
 
 
 def third_difference(actions: Tensor | np.ndarray) -> Tensor:
@@ -95,7 +102,7 @@ class ChunkExecutor:
         predict: Predictor,
         horizon: int,
         execute: int,
-        mode: Literal["replan", "ensemble", "rtc"] = "replan",
+        mode: Mode = "replan",
         *,
         delay: int = 0,
         ensemble_decay: float = 0.01,
@@ -105,6 +112,10 @@ class ChunkExecutor:
             raise ValueError(f"execute must be in [1, horizon={horizon}], got {execute}")
         if execute + delay > horizon:
             raise ValueError(f"execute ({execute}) + delay ({delay}) exceeds the horizon ({horizon})")
+        if mode not in ("replan", "ensemble", "rtc"):
+            raise ValueError(f"chunk execution mode {mode!r} is not one of replan, ensemble, rtc")
+        if mode == "ensemble" and delay:
+            raise ValueError("delay applies to replan / rtc; ensemble predicts every `execute` steps")
         self.predict, self.horizon, self.execute, self.mode = predict, horizon, execute, mode
         self.delay, self.ensemble_decay, self.schedule = delay, ensemble_decay, schedule
         self.reset()
@@ -175,3 +186,98 @@ class ChunkExecutor:
             return float(prof.mean())
         w = weights[: prof.numel()].to(prof.dtype)
         return float((prof * w).sum() / w.sum().clamp_min(1e-12))
+
+
+@dataclass(frozen=True)
+class ChunkExecution:
+    """How a controller runs a head's chunks: one option that eval, the demo and predict read.
+
+    mode: ``replan`` (run ``execute`` actions, predict again), ``ensemble`` (ACT: predict every
+    ``execute`` steps, run the weighted mean of every chunk covering the step, weight
+    ``exp(-ensemble_decay * i)`` with i = 0 for the OLDEST chunk, normalized to sum 1), ``rtc``
+    (replan, the new chunk inpainted onto the old one's unexecuted actions, ``rtc_weights``).
+    execute: actions per chunk before predicting again; None = the recipe's choice for the mode
+    (whole chunk for replan, 1 for ensemble, half the chunk for rtc).
+    delay: replan / rtc only: old-chunk actions that still run after a replan (inference latency).
+    """
+
+    mode: Mode = "replan"
+    execute: int | None = None
+    delay: int = 0
+    ensemble_decay: float = 0.01
+    schedule: Schedule = "exp"
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("replan", "ensemble", "rtc"):
+            raise ValueError(f"chunking.mode: {self.mode!r} is not one of replan, ensemble, rtc")
+        if self.execute is not None and self.execute < 1:
+            raise ValueError(
+                f"chunking.execute: must be >= 1 (or null for the mode's default), got {self.execute}"
+            )
+        if self.delay < 0:
+            raise ValueError(f"chunking.delay: must be >= 0, got {self.delay}")
+        if self.mode == "ensemble" and self.delay:
+            raise ValueError("chunking.delay applies to replan / rtc only; set chunking.delay=0 for ensemble")
+        if self.ensemble_decay < 0:
+            raise ValueError(
+                f"chunking.ensemble_decay: must be >= 0 (0 = plain mean), got {self.ensemble_decay}"
+            )
+
+    @classmethod
+    def from_options(
+        cls, node: Mapping[str, Any] | None = None, replan_every: int | None = None, where: str = "chunking"
+    ) -> ChunkExecution:
+        """The typed option from a recipe's ``eval.chunking`` / the command line's ``chunking.*``
+        mapping, plus the older ``replan_every`` (the ``execute`` of replan / rtc when the mapping
+        names none; ensembling keeps its own default of a prediction every step)."""
+        from plug_vla.core.config import ConfigError, bind
+
+        values = dict(node or {})
+        if replan_every and "execute" not in values and values.get("mode", "replan") != "ensemble":
+            values["execute"] = int(replan_every)
+        try:
+            return bind(cls, values, where=where)
+        except ConfigError:
+            raise
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+
+    def steps(self, horizon: int) -> int:
+        """Actions run per chunk for a head of this horizon (``execute`` or the mode's default)."""
+        if self.execute is not None:
+            k = self.execute
+        elif self.mode == "ensemble":
+            k = 1
+        elif self.mode == "rtc":
+            k = max(1, horizon // 2)
+        else:
+            k = horizon
+        if not 1 <= k <= horizon or k + self.delay > horizon:
+            raise ValueError(
+                f"chunking: execute ({k}) + delay ({self.delay}) must fit the head's horizon ({horizon}); "
+                f"lower chunking.execute or chunking.delay"
+            )
+        return k
+
+    def executor(self, predict: Predictor, horizon: int) -> ChunkExecutor:
+        return ChunkExecutor(
+            predict,
+            horizon,
+            self.steps(horizon),
+            self.mode,
+            delay=self.delay,
+            ensemble_decay=self.ensemble_decay,
+            schedule=self.schedule,
+        )
+
+    def describe(self, horizon: int) -> str:
+        """One line for the command's log."""
+        k = self.steps(horizon)
+        if self.mode == "ensemble":
+            return (
+                f"temporal ensembling: a chunk every {k} of {horizon} steps, weights exp(-{self.ensemble_decay} i), "
+                f"i = 0 oldest"
+            )
+        extra = f", {self.delay} old actions run while predicting" if self.delay else ""
+        what = "real-time chunking (inpainted)" if self.mode == "rtc" else "replanning"
+        return f"{what} every {k} of the {horizon} actions of a chunk{extra}"

@@ -15,6 +15,7 @@ import torch
 from plug_vla.core.contracts import ActionTarget, Features
 from plug_vla.heads.base import HeadSpec
 from plug_vla.heads.chunking import (
+    ChunkExecution,
     ChunkExecutor,
     ensemble_weights,
     jerk,
@@ -80,6 +81,93 @@ def test_ensemble_of_identical_chunks_is_that_chunk() -> None:
     ex = ChunkExecutor(lambda o, p, w: chunk.roll(-o, 1), horizon=8, execute=1, mode="ensemble")
     out = [float(ex(t)) for t in range(5)]  # chunk predicted at t starts at action t: all agree
     assert out == [0, 1, 2, 3, 4]
+
+
+def distinct_chunks(n: int, horizon: int, dim: int) -> list[torch.Tensor]:
+    """n chunks (1, H, D) whose every value differs, so any other weighting gives another number."""
+    g = gen(5)
+    return [torch.randn(1, horizon, dim, generator=g, dtype=torch.float64) for _ in range(n)]
+
+
+@pytest.mark.parametrize(("execute", "decay"), [(1, 0.5), (2, 0.3), (1, 0.0)])
+def test_ensemble_matches_act_formula_on_distinct_chunks(execute: int, decay: float) -> None:
+    """ACT's temporal ensembling written out: at step t, every chunk c_s predicted at step s with
+    t - s < H contributes c_s[t - s] with weight exp(-decay * i), i = 0 for the OLDEST such chunk,
+    the weights normalized to sum 1. decay = 0 is the plain mean."""
+    h, d, steps = 4, 3, 11
+    chunks = distinct_chunks(steps, h, d)
+    starts: list[int] = []
+
+    def predict(t: int, prefix: torch.Tensor | None, weights: torch.Tensor | None) -> torch.Tensor:
+        assert prefix is None and weights is None  # ensembling never inpaints
+        starts.append(t)
+        return chunks[t]
+
+    ex = ChunkExecution(mode="ensemble", execute=execute, ensemble_decay=decay).executor(predict, h)
+    for t in range(steps):
+        got = ex(t)
+        cover = [s for s in range(0, t + 1, execute) if t - s < h]  # oldest first
+        num = sum(math.exp(-decay * i) * chunks[s][0, t - s] for i, s in enumerate(cover))
+        den = sum(math.exp(-decay * i) for i in range(len(cover)))
+        torch.testing.assert_close(got[0], num / den, rtol=1e-12, atol=1e-12)
+    assert starts == list(range(0, steps, execute))
+    # a hand-checked step: t = 2, execute 1, decay 0.5 averages c0[2], c1[1], c2[0] with 1, e^-.5, e^-1
+    if (execute, decay) == (1, 0.5):
+        ex.reset()
+        outs = [ex(t) for t in range(3)]
+        w = torch.tensor([1.0, math.exp(-0.5), math.exp(-1.0)], dtype=torch.float64)
+        ref = (w[0] * chunks[0][0, 2] + w[1] * chunks[1][0, 1] + w[2] * chunks[2][0, 0]) / w.sum()
+        torch.testing.assert_close(outs[2][0], ref, rtol=1e-12, atol=1e-12)
+        assert not torch.allclose(outs[2][0], chunks[2][0, 0]) and not torch.allclose(
+            outs[2][0], chunks[0][0, 2]
+        )
+
+
+def test_rtc_hands_the_unexecuted_tail_and_the_rtc_weights_to_the_head() -> None:
+    """RTC mode: after k executed actions the head gets the old chunk's actions k.. at the front
+    of ``prefix_actions`` (zeros after), ``rtc_weights(H, H - k, delay)``; the delay steps run
+    from the old chunk; replan mode hands nothing."""
+    h, k, delay = 6, 3, 1
+    chunks = distinct_chunks(4, h, 2)
+    seen: list[tuple[torch.Tensor | None, torch.Tensor | None]] = []
+
+    def predict(t: int, prefix: torch.Tensor | None, weights: torch.Tensor | None) -> torch.Tensor:
+        seen.append((prefix, weights))
+        return chunks[len(seen) - 1]
+
+    ex = ChunkExecution(mode="rtc", execute=k, delay=delay).executor(predict, h)
+    out = [ex(t) for t in range(7)]
+    assert len(seen) == 3 and seen[0] == (None, None)
+    prefix, weights = seen[1]
+    assert prefix is not None and weights is not None
+    torch.testing.assert_close(prefix[:, : h - k], chunks[0][:, k:], rtol=0, atol=0)
+    assert bool((prefix[:, h - k :] == 0).all())
+    torch.testing.assert_close(weights, rtc_weights(h, h - k, delay, "exp"), rtol=0, atol=0)
+    # executed: c0[0..2]; then k actions of the new chunk, its first replaced by c0[3] (it ran while
+    # c1 was computed): c0[3], c1[1], c1[2]; then c2's first is replaced by c1[3]
+    expect = [chunks[0][:, 0], chunks[0][:, 1], chunks[0][:, 2], chunks[0][:, 3], chunks[1][:, 1]]
+    expect += [chunks[1][:, 2], chunks[1][:, 3]]
+    for got, want in zip(out, expect, strict=True):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+    seen.clear()
+    ex = ChunkExecution(mode="replan", execute=k).executor(predict, h)
+    for t in range(5):
+        ex(t)
+    assert seen[1] == (None, None)
+
+
+def test_chunk_execution_option_defaults_and_errors() -> None:
+    assert ChunkExecution().steps(8) == 8
+    assert ChunkExecution(mode="ensemble").steps(8) == 1
+    assert ChunkExecution(mode="rtc").steps(8) == 4
+    assert ChunkExecution(execute=3).steps(8) == 3
+    with pytest.raises(ValueError, match="chunking.mode"):
+        ChunkExecution(mode="average")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="chunking.delay"):
+        ChunkExecution(mode="ensemble", delay=1)
+    with pytest.raises(ValueError, match="horizon"):
+        ChunkExecution(execute=6, delay=3).steps(8)
+    assert "exp(-0.5 i)" in ChunkExecution(mode="ensemble", ensemble_decay=0.5).describe(8)
 
 
 # -- real-time chunking on a trained tiny flow head ---------------------------------------------------
@@ -169,3 +257,16 @@ def test_rtc_makes_consecutive_chunks_agree_and_lowers_boundary_jerk(trained_flo
     assert (rtc.overlap_profile() <= plain.overlap_profile()).all()
     assert rtc.overlap_error(w) < 0.5 * plain.overlap_error(w)
     assert rep["rtc"]["boundary"] < 0.5 * rep["replan"]["boundary"]
+
+
+def test_chunk_execution_from_recipe_and_command_line_options() -> None:
+    from plug_vla.core.config import ConfigError
+
+    assert ChunkExecution.from_options(None, replan_every=4) == ChunkExecution(execute=4)
+    ens = ChunkExecution.from_options({"mode": "ensemble", "ensemble_decay": 0.2}, replan_every=4)
+    assert ens == ChunkExecution(mode="ensemble", ensemble_decay=0.2) and ens.steps(8) == 1
+    assert ChunkExecution.from_options({"mode": "rtc", "execute": 2}, replan_every=4).steps(8) == 2
+    with pytest.raises(ConfigError, match="ensemble_dacay"):
+        ChunkExecution.from_options({"ensemble_dacay": 0.1})
+    with pytest.raises(ConfigError, match="chunking.delay"):
+        ChunkExecution.from_options({"mode": "ensemble", "delay": 2})
