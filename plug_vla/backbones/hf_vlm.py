@@ -69,8 +69,10 @@ class VLMConfig:
     allow_missing_cameras: bool = False  # mask any camera's tokens when missing, not only optional ones
     image_size: int | tuple[int, int] | None = None  # per-camera (H, W) the vision tower sees
     # None: the backbone's default; "pad_left_top": lerobot SmolVLA's resize_with_pad (truncated size,
-    # bilinear without antialiasing, black bars on the left and top)
-    resize: Literal["resize", "pad", "pad_left_top"] | None = None
+    # bilinear without antialiasing, black bars on the left and top); "processor": as transformers'
+    # torchvision image processors do it (the uint8 image resized and rounded back to uint8, then the
+    # fused rescale + normalize), so pixels match a reference that fed the HF processor exactly
+    resize: Literal["resize", "pad", "pad_left_top", "processor"] | None = None
     prompt: str | None = None  # "{images}...{instruction}" format string instead of the chat template
     lm_reserved_tail: int | None = None  # Features.lm.reserved_tail override (FAST vocabulary mapping)
 
@@ -274,6 +276,7 @@ class HFVLMBackbone(Backbone):
     add_special_tokens: ClassVar[bool] = True  # as the model's processor tokenizes
     fallback_chat_template: ClassVar[str | None] = None
     first_position: ClassVar[int] = 0  # position id of the first token (PaliGemma counts from 1)
+    padding_side: str = "right"  # where ``tokenize`` pads a batch (instance attribute where configurable)
 
     def __init__(self, config: VLMConfig, schema: Schema, assets: Path | str | None = None) -> None:
         super().__init__(config, schema, assets)
@@ -577,12 +580,20 @@ class HFVLMBackbone(Backbone):
     def tokenize(
         self, instructions: tuple[str, ...] | list[str], device: torch.device
     ) -> tuple[Tensor, Tensor]:
-        """Right-padded (B, N) ids and (B, N) bool validity."""
+        """Padded (B, N) ids and (B, N) bool validity; right padding unless ``padding_side`` is "left"
+        (StarVLA pads on the left: positions and causal attention see the same valid tokens either
+        way, but a gather by position must know where the padding went)."""
         rows = [self.token_ids(s) for s in instructions]
         n = max(len(r) for r in rows)
-        ids = torch.tensor([r + [self.pad_id] * (n - len(r)) for r in rows], dtype=torch.long)
-        valid = torch.tensor([[True] * len(r) + [False] * (n - len(r)) for r in rows], dtype=torch.bool)
-        return ids.to(device, non_blocking=True), valid.to(device, non_blocking=True)
+        left = self.padding_side == "left"
+        ids, valid = [], []
+        for r in rows:
+            pad = n - len(r)
+            ids.append([self.pad_id] * pad + r if left else r + [self.pad_id] * pad)
+            valid.append([False] * pad + [True] * len(r) if left else [True] * len(r) + [False] * pad)
+        ids_t = torch.tensor(ids, dtype=torch.long)
+        valid_t = torch.tensor(valid, dtype=torch.bool)
+        return ids_t.to(device, non_blocking=True), valid_t.to(device, non_blocking=True)
 
     def position_ids(self, ids: Tensor, valid: Tensor, mask: Tensor) -> Tensor:
         """Position ids as the model computes them by default: (B, N), or (3, B, N) for M-RoPE.
@@ -614,9 +625,7 @@ class HFVLMBackbone(Backbone):
                 x = torch.zeros(b, 3, h, w, device=dev)
                 m = torch.zeros(b, dtype=torch.bool, device=dev)
             else:
-                x = resize_images(
-                    img.to(dev, non_blocking=True), (h, w), self.resize_mode, self.interpolation
-                )
+                x = self.resize_camera(img.to(dev, non_blocking=True), (h, w))
                 m = obs.image_masks.get(cam.name)
                 if m is None:
                     m = torch.ones(b, dtype=torch.bool, device=dev)
@@ -630,9 +639,27 @@ class HFVLMBackbone(Backbone):
                             )
                     else:
                         x = x * m.view(-1, 1, 1, 1).to(x.dtype)
-            pixels.append((x - mean_t) / std_t)
+            if self.resize_mode == "processor":  # x holds uint8 values: the processor's fused normalize
+                pixels.append((x - mean_t * 255.0) / (std_t * 255.0))
+            else:
+                pixels.append((x - mean_t) / std_t)
             masks.append(m)
         return torch.stack(pixels, 1).to(self.vision_dtype), torch.stack(masks, 1)
+
+    def resize_camera(self, img: Tensor, size: tuple[int, int]) -> Tensor:
+        """(B, 3, H, W) uint8 -> (B, 3, h, w) float: in [0, 1], or in 0..255 for ``resize: processor``
+        (torchvision's resize of the uint8 image, rounded to uint8 as the HF image processors do)."""
+        if self.resize_mode == "processor":
+            from torchvision.transforms.v2 import InterpolationMode
+            from torchvision.transforms.v2 import functional as tvF
+
+            mode = (
+                InterpolationMode.BICUBIC if self.interpolation == "bicubic" else InterpolationMode.BILINEAR
+            )
+            if tuple(img.shape[-2:]) != tuple(size):
+                img = tvF.resize(img, list(size), interpolation=mode, antialias=True)
+            return img.float()
+        return resize_images(img, size, self.resize_mode, self.interpolation)
 
     def _norm_tensors(self, dev: torch.device) -> tuple[Tensor, Tensor]:
         """(1, 3, 1, 1) mean and std on ``dev``, made once per device (no host->device copy per call)."""

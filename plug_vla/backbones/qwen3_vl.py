@@ -6,20 +6,31 @@ vision tower are added to the first LLM layers' image positions by transformers'
 Images: 16 px patches merged 2x2, so a 256 px camera gives 8 x 8 = 64 tokens (256 px is also the
 published processor's minimum, ``shortest_edge`` 65536 pixels); CLIP-style normalization with mean
 and std 0.5.
+
+In-prompt action tokens (``action_tokens: H``, StarVLA's QwenOFT): the instruction gets the suffix
+`` Please predict the next H robot actions: <action>`` + H x "🔍" + ``<action>.``, optionally inside
+StarVLA's CoT template (``instruction_template``), the batch is padded on the LEFT, and the final
+hidden states (after the last norm) at the LAST H positions whose id is the placeholder's first
+token id go to the head as ``Features.extras["action_queries"]`` (B, H, D). StarVLA's image path is
+``host_resize`` (PIL bicubic on the host, its ``obs_image_size``, 224 px) and then the processor's
+own resize (``resize: processor``: smart_resize lifts 224 to 256 px: 64 tokens per camera).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
-from plug_vla.backbones.hf_vlm import _KV_RECORD, preset_param_counts_for
+from plug_vla.backbones.hf_vlm import _KV_RECORD, VLMConfig, preset_param_counts_for
 from plug_vla.backbones.lm import HFLanguageModel, PrefixCache
 from plug_vla.backbones.qwen_vl_common import QWEN3_VL_CHAT_TEMPLATE, QwenVLBackbone, patch_rows
-from plug_vla.core.contracts import Features, Observation
+from plug_vla.core.config import ConfigError
+from plug_vla.core.contracts import ContractError, Features, Observation
 
 # Architecture values from the published config.json files; parameter counts from the published
 # safetensors metadata (huggingface.co/api/models/<id>: safetensors.total), which the meta-device
@@ -166,6 +177,57 @@ PUBLISHED: dict[str, tuple[int, str]] = {
 }
 
 
+STARVLA_ACTION_TOKEN = "🔍"
+STARVLA_ACTION_SUFFIX = " Please predict the next {n} robot actions: <action>{tokens}<action>."
+
+
+@dataclass
+class Qwen3VLConfig(VLMConfig):
+    """``VLMConfig`` plus StarVLA's in-prompt action tokens and its host-side image resize.
+
+    ``action_tokens`` > 0 turns the mode on (QwenOFT: the action horizon, 8 for LIBERO).
+    ``instruction_template``: StarVLA's ``datasets.vla_data.CoT_prompt``; its ``{instruction}`` is
+    replaced by the instruction WITH the action suffix, as StarVLA does.
+    ``host_resize``: (H, W) every camera is resized to on the host with PIL bicubic before the
+    backbone's own resize (StarVLA's dataloader and ``obs_image_size``: 224 x 224).
+    """
+
+    action_tokens: int = 0
+    action_token: str = STARVLA_ACTION_TOKEN
+    action_suffix: str = STARVLA_ACTION_SUFFIX
+    instruction_template: str | None = None
+    padding: Literal["right", "left"] = "right"
+    host_resize: list[int] | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.action_tokens < 0:
+            raise ValueError(f"action_tokens must be >= 0, got {self.action_tokens}")
+        if self.action_tokens and "{tokens}" not in self.action_suffix:
+            raise ValueError("action_suffix must contain {tokens} (where the placeholders go)")
+        if self.instruction_template is not None and "{instruction}" not in self.instruction_template:
+            raise ValueError("instruction_template must contain {instruction}")
+        if self.host_resize is not None:
+            hr = self.host_resize
+            self.host_resize = [int(hr), int(hr)] if isinstance(hr, int) else [int(v) for v in hr]
+            if len(self.host_resize) != 2:
+                raise ValueError(f"host_resize must be [H, W], got {hr}")
+
+
+def pil_resize(img: Tensor, size: tuple[int, int]) -> Tensor:
+    """(B, 3, H, W) uint8 -> (B, 3, h, w) uint8 through PIL's bicubic resize, image by image (what
+    StarVLA's ``Image.resize`` does; PIL returns a copy when the size already matches)."""
+    from PIL import Image
+
+    if tuple(img.shape[-2:]) == tuple(size):
+        return img
+    out = []
+    for x in img.detach().cpu().permute(0, 2, 3, 1).numpy():
+        r = Image.fromarray(np.ascontiguousarray(x)).resize((size[1], size[0]), Image.BICUBIC)
+        out.append(torch.from_numpy(np.asarray(r).copy()))
+    return torch.stack(out).permute(0, 3, 1, 2).contiguous().to(img.device)
+
+
 @dataclass
 class StaticPrefix:
     """What one static-shape prefix needs besides the pixels: every tensor here depends only on the
@@ -215,6 +277,7 @@ class Qwen3VLBackbone(QwenVLBackbone):
     """
 
     static_prefix: bool = False
+    Config: ClassVar[type] = Qwen3VLConfig
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = PRESETS
     PUBLISHED: ClassVar[dict[str, tuple[int, str]]] = PUBLISHED
@@ -224,11 +287,80 @@ class Qwen3VLBackbone(QwenVLBackbone):
     default_mean: ClassVar[tuple[float, float, float]] = (0.5, 0.5, 0.5)
     default_std: ClassVar[tuple[float, float, float]] = (0.5, 0.5, 0.5)
 
+    def __init__(self, config: Qwen3VLConfig, schema: Any, assets: Any = None) -> None:
+        self.padding_side = getattr(config, "padding", "right")
+        super().__init__(config, schema, assets)
+        self.action_token_id: int | None = None
+        if getattr(config, "action_tokens", 0):
+            ids = list(self.tokenizer(config.action_token, add_special_tokens=False)["input_ids"])
+            if not ids:
+                raise ConfigError(
+                    f"backbone.action_token {config.action_token!r}: the tokenizer "
+                    f"({self._tokenizer_dir or 'stand-in'}) encodes it to no token"
+                )
+            self.action_token_id = int(ids[0])  # StarVLA: the first id of the placeholder's encoding
+
     @classmethod
     def hf_classes(cls, model_type: str) -> tuple[type, type]:
-        from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
+        from transformers import Qwen3VLConfig as HFQwen3VLConfig
+        from transformers import Qwen3VLForConditionalGeneration
 
-        return Qwen3VLConfig, Qwen3VLForConditionalGeneration
+        return HFQwen3VLConfig, Qwen3VLForConditionalGeneration
+
+    # -- StarVLA in-prompt action tokens ----------------------------------------------------------
+    def action_prompt(self, instruction: str) -> str:
+        """The text StarVLA's QwenOFT puts in the user turn for one instruction."""
+        c = self.config
+        n = int(getattr(c, "action_tokens", 0))
+        if not n:
+            return instruction
+        text = instruction + c.action_suffix.format(n=n, tokens=c.action_token * n)
+        if c.instruction_template is not None:
+            text = c.instruction_template.replace("{instruction}", text)
+        return text
+
+    def token_ids(self, instruction: str) -> list[int]:
+        return super().token_ids(self.action_prompt(instruction))
+
+    def gather_action_queries(self, ids: Tensor, valid: Tensor, hidden: Tensor) -> Tensor:
+        """(B, H, D) hidden states at the LAST H valid positions holding the placeholder id, in order."""
+        n = int(self.config.action_tokens)
+        hit = (ids == self.action_token_id) & valid
+        counts = hit.sum(1)
+        if bool((counts < n).any()):
+            raise ContractError(
+                f"backbone: the prompt holds {counts.tolist()} action placeholders "
+                f"({self.config.action_token!r}, id {self.action_token_id}) per sample, need {n}"
+            )
+        idx = torch.arange(ids.shape[1], device=ids.device).expand_as(ids)
+        pos = torch.where(hit, idx, torch.full_like(idx, -1)).topk(n, dim=1).values.sort(dim=1).values
+        return hidden.gather(1, pos.unsqueeze(-1).expand(-1, -1, hidden.shape[-1]))
+
+    def resize_camera(self, img: Tensor, size: tuple[int, int]) -> Tensor:
+        hr = getattr(self.config, "host_resize", None)
+        if hr is not None:
+            img = pil_resize(img, (int(hr[0]), int(hr[1])))
+        if self.resize_mode == "processor":
+            self._check_processor_size(tuple(img.shape[-2:]), size)
+        return super().resize_camera(img, size)
+
+    def _check_processor_size(self, got: tuple[int, ...], size: tuple[int, int]) -> None:
+        """``resize: processor`` resizes to the processor's smart_resize of the input: it must be
+        the size the token count was laid out for."""
+        from transformers.models.qwen2_vl.image_processing_qwen2_vl import smart_resize
+
+        pre = self.processor_files.get("preprocessor_config.json") or {}
+        if not pre:  # transformers 5 saves the processors' settings in one processor_config.json
+            pre = (self.processor_files.get("processor_config.json") or {}).get("image_processor") or {}
+        sz = pre.get("size") or {}
+        lo = int(pre.get("min_pixels") or sz.get("shortest_edge") or 65536)
+        hi = int(pre.get("max_pixels") or sz.get("longest_edge") or 16777216)
+        want = smart_resize(int(got[0]), int(got[1]), self.patch_size * self.merge_size, lo, hi)
+        if tuple(want) != tuple(size):
+            raise ContractError(
+                f"backbone: the processor would resize {tuple(got)} images to {tuple(want)} but "
+                f"image_size is {tuple(size)}; set backbone.image_size: {list(want)}"
+            )
 
     # -- static-shape inference path ----------------------------------------------------------
     def static_applies(self) -> bool:
@@ -374,8 +506,14 @@ class Qwen3VLBackbone(QwenVLBackbone):
 
     def encode(self, obs: Observation, *, want_layer_kv: bool = False) -> Features:
         if self.static_prefix and self.static_applies():
-            return self.encode_static(obs, want_layer_kv=want_layer_kv)
-        return super().encode(obs, want_layer_kv=want_layer_kv)
+            feats = self.encode_static(obs, want_layer_kv=want_layer_kv)
+        else:
+            feats = super().encode(obs, want_layer_kv=want_layer_kv)
+        if self.action_token_id is None:
+            return feats
+        ids, valid = self.tokenize(obs.instruction, feats.tokens.device)  # cached token ids
+        queries = self.gather_action_queries(ids, valid, feats.tokens)
+        return dataclasses.replace(feats, extras={**feats.extras, "action_queries": queries})
 
 
 def preset_param_counts() -> dict[str, tuple[int, int, str]]:

@@ -103,6 +103,14 @@ class QwenVLBackbone(HFVLMBackbone):
     def language_model(self) -> nn.Module:
         return self.vlm.model.language_model
 
+    def parameter_parts(self) -> dict[str, str]:
+        """Label -> parameter-name prefix, for ``plug-vla show policy`` (plug_vla.compose.params)."""
+        return {
+            "vision": "vlm.model.visual.",
+            "language": "vlm.model.language_model.",
+            "lm_head": "vlm.lm_head.",
+        }
+
     def _setup_geometry(self) -> None:
         vc = self.vlm.config.vision_config
         self.patch_size = int(vc.patch_size)

@@ -52,7 +52,12 @@ def make_features(b: int, spec: HeadSpec = SPEC, seed: int = 0, requires_grad: b
     )
     if requires_grad:
         tokens.requires_grad_(True)
-    return Features(tokens=tokens, mask=mask, layers=layers, layer_kv=layer_kv)
+    # in-prompt action tokens (qwen3_vl action_tokens: 8, read by starvla_oft): 8 rows of the prefix
+    # plus a per-position code (placeholders differ by position), so gradients reach Features.tokens
+    queries = tokens[:, torch.arange(8) % TOKENS] + torch.randn(8, spec.feature_dim, generator=g)
+    return Features(
+        tokens=tokens, mask=mask, layers=layers, layer_kv=layer_kv, extras={"action_queries": queries}
+    )
 
 
 def make_obs(b: int, spec: HeadSpec = SPEC, seed: int = 1, state: Tensor | None = None) -> Observation:
