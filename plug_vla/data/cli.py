@@ -23,7 +23,8 @@ def _embodiment(args: argparse.Namespace) -> Any:
     from plug_vla.compose.build import select
     from plug_vla.core.registry import EMBODIMENTS
 
-    sel = select("embodiment", EMBODIMENTS, {"name": args.embodiment, **_kv(args.overrides)})
+    name, *inline = args.embodiment  # --embodiment NAME k=v ... (docs/data.md) or k=v after the root
+    sel = select("embodiment", EMBODIMENTS, {"name": name, **_kv([*inline, *args.overrides])})
     return sel.cls(sel.config)
 
 
@@ -77,7 +78,11 @@ def add_parser(sub: Any) -> None:
         s.add_argument("--repo-id", default=None)
         if name != "inspect":
             s.add_argument(
-                "--embodiment", default=None, help="check against / normalize like this embodiment"
+                "--embodiment",
+                nargs="+",
+                default=None,
+                metavar=("NAME", "KEY=VALUE"),
+                help="check against / normalize like this embodiment, with its config after the name",
             )
             s.add_argument(
                 "overrides", nargs="*", help="embodiment config, e.g. image_shapes={front: [3,64,64]}"

@@ -106,6 +106,33 @@ def _to_uint8(img: torch.Tensor) -> torch.Tensor:
     return (img.float() * 255.0).round_().clamp_(0, 255).to(torch.uint8)
 
 
+def _from_decoder(e: BaseException) -> bool:
+    """Whether an exception was raised inside video decoding (lerobot's video_utils, torchcodec, PyAV)."""
+    tb = e.__traceback__
+    while tb is not None:
+        name = tb.tb_frame.f_code.co_filename.replace("\\", "/")
+        if "video_utils" in name or "/torchcodec/" in name or "/av/" in name:
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def media_error(ds: Any, i: int, e: BaseException) -> Exception:
+    """The clean error for sample ``i`` of a LeRobotDataset whose video does not decode."""
+    from plug_vla.data.validate import MediaError
+
+    try:
+        ep = int(ds.hf_dataset[int(i)]["episode_index"])
+    except Exception:  # noqa: BLE001 - the episode is a courtesy; the decode error is the point
+        ep = -1
+    where = f"episode {ep}" if ep >= 0 else f"sample {i}"
+    first = (str(e).strip().splitlines() or [""])[0][:300]
+    return MediaError(
+        f"dataset {ds.root}: the video frames of {where} do not decode ({type(e).__name__}: {first}); "
+        f"plug-vla data validate {ds.root} lists every damaged episode (re-encode or drop them)"
+    )
+
+
 class FrameSource(Dataset):
     """One LeRobotDataset (one split) as the worker sees it: only the keys the embodiment reads,
     images as uint8 and a ``dataset_index``."""
@@ -119,7 +146,12 @@ class FrameSource(Dataset):
         return len(self.ds)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        item = self.ds[i]
+        try:
+            item = self.ds[i]
+        except Exception as e:
+            if _from_decoder(e):
+                raise media_error(self.ds, i, e) from e
+            raise
         out = {k: v for k, v in item.items() if k in self.keys}
         for c in self.cameras:
             if c in out:
@@ -199,7 +231,10 @@ class CachedFrames(Dataset):
             path = ds.root / meta.get_video_file_path(ep, key)
             t0 = row[f"videos/{key}/from_timestamp"]
             ts = [t0 + float(t) for t in self.meta_cols["timestamp"][sl].tolist()]
-            frames = decode_video_frames(path, ts, ds.tolerance_s, self.video_backend, return_uint8=True)
+            try:
+                frames = decode_video_frames(path, ts, ds.tolerance_s, self.video_backend, return_uint8=True)
+            except Exception as e:
+                raise media_error(ds, sl.start, e) from e
             out[sl] = _to_uint8(frames)
         return out
 

@@ -73,6 +73,22 @@ class DatasetError(ValueError):
         super().__init__("\n".join(lines))
 
 
+class MediaError(DatasetError):
+    """A video frame that does not decode while training or predicting: one line naming the file and
+    episode and the command that lists every damaged episode, never the decoder's traceback.
+
+    Built from a plain message so that a DataLoader worker's copy (which torch re-creates as
+    ``MediaError("Caught MediaError in DataLoader worker ... Original Traceback ...")``) keeps only
+    the message itself."""
+
+    def __init__(self, message: str) -> None:
+        text = str(message)
+        if "Original Traceback" in text and "MediaError: " in text:
+            text = text.rsplit("MediaError: ", 1)[1].strip()
+        ValueError.__init__(self, text)
+        self.problems = {}
+
+
 def check_datasets(data: Any, embodiment: Embodiment) -> list[Problem]:
     """Training's preflight: ``validate`` every dataset of a DataConfig; raise DatasetError on any
     error, print and return the warnings. Model-space stats are left to the datamodule, which

@@ -4,6 +4,8 @@ shared synthetic LIBERO dataset, report none of them."""
 
 from __future__ import annotations
 
+import argparse
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -12,7 +14,7 @@ import pytest
 
 from plug_vla.data.sanity import estimate_lag, fit_action, instruction_issue
 from plug_vla.data.validate import Problem, validate
-from tests.conftest import run_cli
+from tests.conftest import _cache_dir, run_cli
 
 from . import scenes
 
@@ -21,14 +23,32 @@ CAM = scenes.CAMERA
 
 @pytest.fixture(scope="session")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], Path]:
+    """defect -> its scene dataset, written once per session (or reused from PLUG_VLA_TEST_CACHE)."""
     cache: dict[str, Path] = {}
 
     def get(defect: str) -> Path:
         if defect not in cache:
-            cache[defect] = scenes.write_scene(tmp_path_factory.mktemp(f"scene_{defect}") / "ds", defect)
+            root = _cache_dir(tmp_path_factory, f"scene_v1_{defect}")
+            if not (root / "meta" / "info.json").is_file():
+                if root.exists():
+                    shutil.rmtree(root)
+                scenes.write_scene(root, defect)
+            cache[defect] = root
         return cache[defect]
 
     return get
+
+
+def cli_validate(*argv: str, capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    """``plug-vla data validate ARGV`` in this process (the same parser and command function)."""
+    from plug_vla.data.cli import add_parser
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers())
+    args = parser.parse_args(["data", "validate", *argv])
+    capsys.readouterr()
+    rc = args.fn(args)
+    return rc, capsys.readouterr().out
 
 
 def found(probs: list[Problem]) -> set[tuple[str, str, tuple[int, ...], str]]:
@@ -99,11 +119,15 @@ def test_truncated_video_is_an_error_in_validate_and_the_cli(scene) -> None:
     assert r.returncode == 1 and "[video_decode]" in r.stdout and "Traceback" not in r.stderr, r.stderr
 
 
-def test_cli_warnings_do_not_fail_unless_strict(scene) -> None:
-    root = scene("stuck")
-    r = run_cli("data", "validate", str(root))
-    assert r.returncode == 0 and "[gripper_stuck warning]" in r.stdout and "1 warning(s)" in r.stdout
-    assert run_cli("data", "validate", str(root), "--strict").returncode == 1
+def test_cli_warnings_do_not_fail_unless_strict(scene, capsys) -> None:
+    root = str(scene("stuck"))
+    rc, out = cli_validate(root, capsys=capsys)
+    assert rc == 0 and "[gripper_stuck warning]" in out and "1 warning(s)" in out
+    assert cli_validate(root, "--strict", capsys=capsys)[0] == 1
+    assert cli_validate(str(scene("clean")), "--strict", capsys=capsys) == (
+        0,
+        f"{scene('clean')}: no problems\n",
+    )
 
 
 def test_fit_and_lag_against_direct_numbers() -> None:
@@ -118,3 +142,25 @@ def test_fit_and_lag_against_direct_numbers() -> None:
         m = np.r_[np.zeros(lag), c[: len(c) - lag]]  # image motion = command motion, ``lag`` late
         got, r = estimate_lag([(m, c)], 8)
         assert got == lag and r > 0.9
+
+
+def test_undecodable_frames_raise_one_clean_error_in_the_loader(scene) -> None:
+    """What predict and train read through (FrameSource, in a worker process too): a MediaError that
+    names the dataset, the episode and the validate command, with no decoder traceback."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from plug_vla.data.datamodule import FrameSource
+    from plug_vla.data.validate import MediaError
+
+    root = scene("truncated")
+    ds = LeRobotDataset("t", root=root, return_uint8=True)
+    src = FrameSource(ds, [CAM, "observation.state", "action"], [CAM], 0)
+    assert src[0][CAM].shape == (3, scenes.SIZE, scenes.SIZE)  # episode 0 lies before the cut
+    with pytest.raises(MediaError) as err:
+        src[len(src) - 1]
+    assert "episode 2" in str(err.value) and f"plug-vla data validate {root}" in str(err.value)
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(src, [len(src) - 1]), num_workers=1)
+    with pytest.raises(MediaError) as err:
+        next(iter(loader))
+    assert str(err.value).startswith(f"dataset {root}:") and "Traceback" not in str(err.value)
