@@ -52,6 +52,10 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   log "pip install (one command; a cold cache takes a few minutes)"
   "$VENV/bin/python" -m pip install -q --upgrade pip
   "$VENV/bin/python" -m pip install -q -e ".[sims,dev]"
+  # lerobot's plugin discovery finds these by distribution name (lerobot-rollout --policy.type=plug_vla,
+  # --robot.type=plug_vla_sim); their dependencies are the ones just installed
+  "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation \
+    -e plugins/lerobot_policy_plug_vla -e plugins/lerobot_robot_plug_vla_sim
   echo "$want" > "$stamp"
 fi
 # setuptools may leave a *.egg-info in the source tree; first on sys.path when running from the
