@@ -119,6 +119,12 @@ def cmd_recipes(args: argparse.Namespace) -> int:
 def cmd_show(args: argparse.Namespace) -> int:
     from plug_vla.core.registry import REGISTRIES
 
+    if args.kind == "policy":  # parameter counts by part, the architecture built on the meta device
+        from plug_vla.compose.params import format_counts, policy_part_counts
+
+        print(f"{args.name}: parameters by part (built on the meta device; no weights read)")
+        print(format_counts(policy_part_counts(args.name)))
+        return 0
     kind = args.kind if args.kind.endswith("s") else args.kind + "s"
     reg = REGISTRIES[kind]
     cls = reg.get(args.name)
@@ -325,9 +331,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("kind", nargs="?", choices=["backbones", "heads", "embodiments", "sims", "recipes"])
     s.set_defaults(fn=cmd_list)
 
-    s = sub.add_parser("show", help="a component's config fields, presets and (backbones) parameter counts")
-    s.add_argument("kind", help="backbone | head | embodiment | sim")
-    s.add_argument("name")
+    s = sub.add_parser(
+        "show",
+        help="a component's config fields, presets and (backbones) parameter counts; "
+        "`show policy <dir>`: a policy's parameters by part",
+    )
+    s.add_argument("kind", help="backbone | head | embodiment | sim | policy")
+    s.add_argument("name", help="the component's registered name, or a policy directory for `policy`")
     s.set_defaults(fn=cmd_show)
 
     s = sub.add_parser("recipes", help="every recipe, including plugin packages' (plug_vla.recipes)")

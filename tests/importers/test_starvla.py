@@ -177,3 +177,40 @@ def test_state_dict_keys_and_shapes_that_do_not_match(
     torch.save(bad, pt)
     rc, out = import_cli(capsys, str(run), str(tmp_path / "p3"), "--base-vlm", vlm)
     assert rc == 2 and "head.fc_out.weight (6, 128) vs (7, 128)" in out, out
+
+
+def test_show_policy_counts_starvlas_head_at_qwen3_vl_8b_size(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], starvla_policy_dir: Path
+) -> None:
+    """``plug-vla show policy``: parts built on the meta device. At Qwen3-VL-8B size (the qwen3_vl
+    preset: huggingface.co/Qwen/Qwen3-VL-8B-Instruct config.json, whose meta build gives the published
+    8,767,123,696 parameters) the head is StarVLA's 167,911,431, as StarVLA's own class builds it
+    (make_fixture.py records that count in PROVENANCE.json)."""
+    import json
+
+    from plug_vla.cli.main import main
+
+    def show(path: Path) -> dict[str, int]:
+        assert main(["show", "policy", str(path)]) == 0
+        rows = {}
+        for line in capsys.readouterr().out.splitlines()[1:]:
+            label, _, n = line.rpartition(" ")
+            rows[label.strip()] = int(n.replace(",", ""))
+        return rows
+
+    tiny = show(starvla_policy_dir)
+    assert tiny["head"] == sum(v for k, v in tiny.items() if k.startswith("head.")) > 0
+    big = tmp_path / "er15_8b"
+    big.mkdir()
+    nodes = {
+        "backbone": {"name": "qwen3_vl", "preset": "qwen3-vl-8b-instruct", "action_tokens": 8},
+        "head": {"name": "starvla_oft", "horizon": 8},
+        "embodiment": {"name": "libero_franka", "state_key": None, "action_norm": "min_max"},
+    }
+    (big / "config.json").write_text(json.dumps(nodes))  # a directory without weights: counted all the same
+    rows = show(big)
+    reference = json.loads((STARVLA / "PROVENANCE.json").read_text())["starvla_head_params_qwen3_vl_8b"]
+    assert rows["head"] == reference == 167_911_431
+    vlm = rows["backbone vision"] + rows["backbone language"] + rows["backbone lm_head"]
+    assert vlm == 8_767_123_696 and "backbone (other)" not in rows
+    assert rows["total"] == vlm + rows["head"]
