@@ -413,6 +413,7 @@ def _extra_commands() -> list[Any]:
         ("plug_vla.serve.cli", "add_parser"),
         ("plug_vla.importers.cli", "add_parser"),
         ("plug_vla.evaluation.predict", "add_parser"),
+        ("plug_vla.evaluation.report", "add_parser"),
     ):
         try:
             m = __import__(mod, fromlist=[attr])
