@@ -59,7 +59,7 @@ class SafetyProcessorStep(PolicyActionProcessorStep):
         from plug_vla.serve.safety_hook import safety_factory
 
         self.filter = safety_factory(dict(self.spec or {}), int(self.dim))().filter
-        self.episode, self.step = 0, 0
+        self.episode, self.step, self._started = 0, 0, False
         self._log = None
         if self.log_path:
             p = Path(self.log_path)
@@ -100,10 +100,11 @@ class SafetyProcessorStep(PolicyActionProcessorStep):
         return out.to(action.device)
 
     def reset(self) -> None:
-        if self.step:
+        if self.step:  # lerobot also resets once before the first episode: only a run episode counts
             self.episode += 1
-        if self.step or self.episode == 0:
+        if self.step or not self._started:
             self._write({"event": "episode_start", "episode": self.episode})
+            self._started = True
         self.step = 0
         self.filter.last = None
 
