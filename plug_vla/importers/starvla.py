@@ -204,6 +204,9 @@ def components(
         "binary_gripper": True,
         "gripper_convention": "open_1_close_0",  # IPEC-COMMUNITY LIBERO data, read so by StarVLA's client
         "horizon": horizon,
+        # StarVLA's LIBERO client hands the server 224 px frames (sim protocol starvla does the same);
+        # fine-tuning on the 256 px LeRobot datasets sets image_shapes back to 256 (host_resize: 224)
+        "image_shapes": {cam: [3, host[0], host[1]] for cam in ("image", "wrist_image")},
     }
     act = stats["action"]
     raw = {k: [float(v) for v in act[k]] for k in ("mean", "std", "min", "max", "q01", "q99") if k in act}
@@ -267,13 +270,14 @@ def convert(src: str | Path, *, base_vlm: str | Path | None = None, unnorm_key: 
         "weight_decay": float(_get(cfg, "trainer.weight_decay", 0.0) or 0.0),
     }
     recipe = {
+        "sim": {"name": "libero", "protocol": "starvla"},  # `plug-vla eval <dir>` runs StarVLA's protocol
         "imported_from": {
             "framework": "starvla",
             "policy": "QwenOFT",
             "checkpoint": str(ckpt),
             "base_vlm": str(vlm),
             "unnorm_key": key,
-        }
+        },
     }
     policy = build_policy(
         {"backbone": backbone, "head": head, "embodiment": embodiment, "optim": optim, **recipe},

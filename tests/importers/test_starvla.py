@@ -5,6 +5,7 @@ StarVLA's training-time transform does (within 1e-6), and every broken input get
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -30,9 +31,19 @@ def policy(starvla_policy_dir: Path):  # noqa: ANN201
     return VLAPolicy.from_dir(starvla_policy_dir)
 
 
+def pil_224(images: np.ndarray) -> np.ndarray:
+    """(..., 256, 256, 3) -> (..., 224, 224, 3): PIL's default (bicubic) resize, StarVLA's
+    ``resize_images`` to ``obs_image_size``; what a 224 px frame source hands the imported policy."""
+    from PIL import Image
+
+    flat = images.reshape(-1, *images.shape[-3:])
+    out = [np.asarray(Image.fromarray(x).resize((224, 224))) for x in flat]
+    return np.stack(out).reshape(*images.shape[:-3], 224, 224, 3)
+
+
 def dataset_batch(ref: dict[str, np.ndarray]) -> dict:
-    """The reference's two samples as LIBERO dataset rows (upright 256 px frames, two cameras)."""
-    imgs = torch.from_numpy(ref["images"]).permute(0, 1, 4, 2, 3)  # (B, cams, 3, H, W)
+    """The reference's samples as rows of the imported embodiment (upright 224 px frames, two cameras)."""
+    imgs = torch.from_numpy(pil_224(ref["images"])).permute(0, 1, 4, 2, 3)  # (B, cams, 3, H, W)
     return {
         "observation.images.image": imgs[:, 0],
         "observation.images.wrist_image": imgs[:, 1],
@@ -57,6 +68,23 @@ def test_chunk_matches_starvla(policy, ref) -> None:  # noqa: ANN001
     np.testing.assert_allclose(chunk.actions.numpy(), ref["normalized"], rtol=0, atol=TOL)
     actions = policy.embodiment.decode(chunk)
     np.testing.assert_allclose(actions, ref["actions"], rtol=0, atol=TOL)
+
+
+def test_chunk_matches_starvla_from_256px_frames(policy, ref) -> None:  # noqa: ANN001
+    """The reference's own 256 px frames straight to the backbone: its host resize (PIL bicubic to
+    224, StarVLA's obs_image_size) and then the processor's resize (smart_resize to 256 px)."""
+    obs, _ = policy.embodiment.encode(dataset_batch(ref), with_target=False)
+    imgs = torch.from_numpy(ref["images"]).permute(0, 1, 4, 2, 3)
+    obs = dataclasses.replace(obs, images={"image": imgs[:, 0], "wrist_image": imgs[:, 1]})
+    chunk = policy.predict_chunk(obs)
+    np.testing.assert_allclose(chunk.actions.numpy(), ref["normalized"], rtol=0, atol=TOL)
+
+
+def test_policy_directory_carries_starvlas_eval_protocol(policy) -> None:  # noqa: ANN001
+    assert policy.meta.recipe["sim"] == {"name": "libero", "protocol": "starvla"}
+    assert [tuple(c.shape) for c in policy.embodiment.cameras()] == [(3, 224, 224), (3, 224, 224)]
+    assert policy.embodiment.config.gripper_convention == "open_1_close_0"
+    assert policy.embodiment.state_keys() == []
 
 
 def test_normalization_round_trip_matches_starvla(policy, ref) -> None:  # noqa: ANN001
