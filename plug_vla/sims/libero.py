@@ -15,6 +15,19 @@ The no-op settle steps run inside ``reset``, so actors see the settled scene and
 is the suite's policy-step cap (220 / 280 / 300 / 520 / 400). ``reset(seed, task, init_state)``
 takes an official episode index (or a flattened MuJoCo state) as ``init_state``; without one, the
 episode index is ``seed % 50``, so recorders that only pass seeds still start from official states.
+
+``protocol`` (:data:`PROTOCOLS`) names how an evaluation client feeds the policy, because the anchors'
+clients differ and a checkpoint is only comparable under its own: ``plug_vla`` hands the policy the
+renders and the state as they are; ``starvla`` is StarVLA's LIBERO client (``examples/LIBERO/eval_files``,
+starVLA 3422b9f): 256 px renders rotated 180 degrees and resized to 224 with PIL bilinear (in that
+order), no state, one request per chunk with the whole chunk executed open loop, ``env.seed(7)`` once
+per task env with LIBERO's default hard reset, as its client builds the env (the seed changes the
+renders, not the state, after ``set_init_state``: episode i sees the RNG after i resets, so episodes
+match StarVLA's when a task's episodes run in order in one process, ``workers=0``). The gripper
+post-processing belongs to the data's convention (``libero_franka``'s ``gripper_convention``: StarVLA's
+``1 - 2 * (g > 0.5)`` for its 1 open / 0 close data), applied by evaluation through the embodiment.
+A policy directory carries the protocol in its recipe's ``sim`` section (``sim: {name: libero,
+protocol: starvla}``), which ``plug-vla eval <dir> sim=libero`` merges under the command line's keys.
 """
 
 from __future__ import annotations
@@ -24,7 +37,7 @@ import io
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -55,6 +68,40 @@ STATE_NAMES: list[str] = [
     "gripper_qpos_r",
 ]
 ACTION_NAMES: list[str] = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+
+
+@dataclass(frozen=True)
+class ClientProtocol:
+    """What an evaluation client sends a policy and how it executes the answer."""
+
+    name: str
+    render_size: int | None  # camera renders (None: LiberoConfig.image_size)
+    policy_image_size: int | None  # both cameras resized to this with PIL bilinear (None: as rendered)
+    send_state: bool  # observation.state in the observations the policy gets
+    open_loop_chunks: bool  # one request per chunk, every action of it executed
+    # env.seed once when a task's env is built (StarVLA's client), not before every reset: the seed
+    # changes the renders (not the state) after set_init_state, so episode i sees the RNG after i resets
+    seed_once: bool = False
+    hard_reset: bool | None = None  # robosuite's reset mode (None: LiberoConfig.hard_reset)
+
+
+PROTOCOLS: dict[str, ClientProtocol] = {
+    "plug_vla": ClientProtocol("plug_vla", None, None, True, False),
+    # StarVLA's LIBERO client: LIBERO_ENV_RESOLUTION 256, ModelClient image_size (224, 224) with
+    # Image.BILINEAR after the 180-degree rotation, example = {image, lang} only, step % chunk == 0
+    # (OffScreenRenderEnv built with LIBERO's defaults: hard_reset=True); env.seed(7) once per task env
+    "starvla": ClientProtocol("starvla", 256, 224, False, True, seed_once=True, hard_reset=True),
+}
+ProtocolName = Literal["plug_vla", "starvla"]
+
+
+def pil_resize(img: np.ndarray, size: int) -> np.ndarray:
+    """(H, W, 3) uint8 -> (size, size, 3) with PIL's bilinear filter, as StarVLA's client resizes."""
+    from PIL import Image
+
+    if img.shape[0] == size and img.shape[1] == size:
+        return img
+    return np.asarray(Image.fromarray(np.ascontiguousarray(img)).resize((size, size), Image.BILINEAR))
 
 
 def ensure_libero_config() -> Path:
@@ -113,7 +160,8 @@ class LiberoConfig:
 
     suite: str = "libero_goal"  # libero_spatial | libero_object | libero_goal | libero_10 | libero_90
     task_ids: list[int] | None = None  # subset of the suite's task ids (None: all of them)
-    image_size: int = 256  # both cameras, square (the anchors' protocol)
+    image_size: int = 256  # both cameras' renders, square (the anchors' protocol)
+    protocol: ProtocolName = "plug_vla"  # how the policy is fed (module docstring, PROTOCOLS)
     cameras: bool = True
     render_size: int | None = None  # render() frames for videos; default image_size
     max_steps: int | None = None  # policy steps per episode; default the suite's cap
@@ -146,6 +194,14 @@ class LiberoEnv(SimEnv):
         super().__init__(config)
         if config.suite not in SUITE_MAX_STEPS:
             raise ConfigError(f"sim.suite: {config.suite!r} is not one of {sorted(SUITE_MAX_STEPS)}")
+        if config.protocol not in PROTOCOLS:
+            raise ConfigError(f"sim.protocol: {config.protocol!r} is not one of {sorted(PROTOCOLS)}")
+        self.protocol = PROTOCOLS[config.protocol]
+        if self.protocol.render_size is not None and config.image_size != self.protocol.render_size:
+            raise ConfigError(
+                f"sim.image_size={config.image_size}: protocol {config.protocol} renders at "
+                f"{self.protocol.render_size} px (drop image_size, or use protocol=plug_vla)"
+            )
         ensure_libero_config()
         from libero.libero import benchmark
 
@@ -176,6 +232,11 @@ class LiberoEnv(SimEnv):
         self._success = False
 
     # tasks -------------------------------------------------------------------------------------
+    @property
+    def open_loop_chunks(self) -> bool:
+        """The protocol executes each predicted chunk whole (evaluation replans only when it runs out)."""
+        return self.protocol.open_loop_chunks
+
     @property
     def suite_name(self) -> str:
         return self.config.suite
@@ -233,9 +294,11 @@ class LiberoEnv(SimEnv):
             camera_heights=c.image_size,
             camera_widths=c.image_size,
             use_camera_obs=c.cameras,
-            hard_reset=c.hard_reset,
+            hard_reset=c.hard_reset if self.protocol.hard_reset is None else self.protocol.hard_reset,
         )
         self._env_task = task
+        if self.protocol.seed_once:
+            self._env.seed(c.env_seed)
 
     def reset(self, seed: int, task: int | None = None, init_state: Any = None) -> dict[str, np.ndarray]:
         """Official episode ``init_state`` (index) or ``seed % n`` of ``task``, settled by the wait steps."""
@@ -255,7 +318,8 @@ class LiberoEnv(SimEnv):
         else:
             self.episode = -1
             state = np.asarray(init_state, dtype=np.float64)
-        self._env.seed(self.config.env_seed)
+        if not self.protocol.seed_once:
+            self._env.seed(self.config.env_seed)
         self._env.reset()
         for robot in self.robosuite_env.robots:  # the gripper's command ramp outlives a soft reset
             robot.gripper.current_action = np.zeros(robot.gripper.dof)
@@ -311,10 +375,19 @@ class LiberoEnv(SimEnv):
         ).astype(np.float32)
 
     def _observe(self) -> dict[str, np.ndarray]:
-        obs = {STATE_KEY: self.state()}
+        p = self.protocol
+        obs = {STATE_KEY: self.state()} if p.send_state else {}
         if self.config.cameras:
-            obs[self.config.image_key] = np.ascontiguousarray(self._raw["agentview_image"])
-            obs[self.config.wrist_key] = np.ascontiguousarray(self._raw["robot0_eye_in_hand_image"])
+            for key, cam in (
+                (self.config.image_key, "agentview_image"),
+                (self.config.wrist_key, "robot0_eye_in_hand_image"),
+            ):
+                img = self._raw[cam]
+                if p.policy_image_size is not None:
+                    # the client resizes the ROTATED render; frames stay in the render's orientation here
+                    # (the embodiment rotates simulator frames), so rotate, resize, rotate back
+                    img = pil_resize(img[::-1, ::-1], p.policy_image_size)[::-1, ::-1]
+                obs[key] = np.ascontiguousarray(img)
         return obs
 
     def dataset_frame(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
