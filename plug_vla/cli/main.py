@@ -221,9 +221,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     policy = None
     recipe_sim: dict[str, Any] = {}
     if policy_dir is not None:
-        from plug_vla.compose.policy import VLAPolicy
+        from plug_vla.evaluation.lerobot_policy import load_eval_policy
 
-        policy = VLAPolicy.from_dir(policy_dir)
+        policy = load_eval_policy(policy_dir)  # a plug_vla or a lerobot (ACT, Diffusion) policy directory
         recipe_sim = dict(policy.meta.recipe.get("sim") or {}) if policy.meta else {}
     name = opts.get("sim") or recipe_sim.get("name")
     if not name:
@@ -235,7 +235,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     base = recipe_sim if recipe_sim.get("name") == name else {}
     sim_node = {**{k: v for k, v in base.items() if k != "name"}, **sim_node, "name": name}
     env = make_sim(sim_node)  # validates the sim config before any episode
-    if policy is not None and env.embodiment != policy.embodiment.selected.name:
+    if policy is not None and hasattr(policy, "check_sim"):
+        policy.check_sim(env)  # a lerobot policy: its input keys against the sim's observation keys
+    elif policy is not None and env.embodiment != policy.embodiment.selected.name:
         raise ConfigError(
             f"sim {name!r} emits embodiment {env.embodiment!r} observations, but the policy was trained for "
             f"{policy.embodiment.selected.name!r}"

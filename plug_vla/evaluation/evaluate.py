@@ -310,9 +310,9 @@ def _worker(args: tuple[str | None, dict, list[Job], int | None, Any]) -> list[E
     torch.set_num_threads(1)
     policy = None
     if policy_dir is not None:
-        from plug_vla.compose.policy import VLAPolicy
+        from plug_vla.evaluation.lerobot_policy import load_eval_policy
 
-        policy = VLAPolicy.from_dir(policy_dir)
+        policy = load_eval_policy(policy_dir)  # a plug_vla or a lerobot policy directory
     return _run_jobs(policy, sim_node, jobs, replan_every, progress=queue.put if queue is not None else None)
 
 
