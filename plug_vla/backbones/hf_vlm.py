@@ -72,7 +72,8 @@ class VLMConfig:
     # bilinear without antialiasing, black bars on the left and top); "processor": as transformers'
     # torchvision image processors do it (the uint8 image resized and rounded back to uint8, then the
     # fused rescale + normalize), so pixels match a reference that fed the HF processor exactly
-    resize: Literal["resize", "pad", "pad_left_top", "processor"] | None = None
+    # "resize_uint8": plain resize rounded to uint8 levels (torchvision's Resize of uint8 frames, G0Tiny)
+    resize: Literal["resize", "pad", "pad_left_top", "processor", "resize_uint8"] | None = None
     prompt: str | None = None  # "{images}...{instruction}" format string instead of the chat template
     lm_reserved_tail: int | None = None  # Features.lm.reserved_tail override (FAST vocabulary mapping)
 
@@ -190,6 +191,13 @@ def standin_tokenizer(
 # ---------------------------------------------------------------------------------------------
 def resize_images(images: Tensor, size: tuple[int, int], mode: str, interpolation: str) -> Tensor:
     """(B, 3, H, W) uint8 -> (B, 3, h, w) float in [0, 1]; "pad" keeps the aspect ratio (black bars)."""
+    if mode == "resize_uint8" and tuple(images.shape[-2:]) != tuple(size):
+        # torchvision's Resize of a uint8 tensor (GalaxeaVLA's image transform): interpolate the 0..255
+        # values, round back to uint8 levels, then scale
+        kw8: dict[str, Any] = {"mode": interpolation, "antialias": interpolation != "nearest"}
+        if interpolation != "nearest":
+            kw8["align_corners"] = False
+        return F.interpolate(images.float(), size=size, **kw8).round_().clamp_(0, 255).div_(255.0)
     x = images.float().div_(255.0)
     if tuple(x.shape[-2:]) == tuple(size):
         return x

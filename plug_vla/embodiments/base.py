@@ -23,6 +23,7 @@ from plug_vla.embodiments.transforms import (
     Normalizer,
     NormMode,
     RelativeMode,
+    Rot6DLayout,
     RotationRepr,
     StatsError,
     from_model,
@@ -60,6 +61,8 @@ class VectorKey:
     skip_norm_dims: dims left unnormalized (e.g. a binary gripper already in {-1, 1}).
     fixed_range: the constant (lo, hi) mapped to [-1, 1] by ``norm="fixed"`` (a gripper in 0..100).
     stepwise: actions only: one set of stats per chunk step (relative offsets grow along the chunk).
+    rot6d: which two vectors of the rotation matrix the model's 6D holds: ``columns`` (plug_vla's
+    default) or ``rows`` (GalaxeaVLA / G0Tiny, pytorch3d's convention).
     """
 
     key: str
@@ -75,6 +78,7 @@ class VectorKey:
     relative_mode: RelativeMode = "delta"
     ref_start: int | None = None
     stepwise: bool = False
+    rot6d: Rot6DLayout = "columns"
 
     @property
     def model_dim(self) -> int:
@@ -178,8 +182,8 @@ class Embodiment:
                     raise ContractError(
                         f"{where}: rotation {vk.rotation} at {vk.rot_start} does not fit {vk.dim} dims"
                     )
-                if vk.norm == "fixed" and vk.fixed_range is None:
-                    raise ContractError(f"{where}: norm 'fixed' needs fixed_range=(lo, hi)")
+                if vk.norm in ("fixed", "fixed_galaxea") and vk.fixed_range is None:
+                    raise ContractError(f"{where}: norm {vk.norm!r} needs fixed_range=(lo, hi)")
                 if any(not 0 <= d < vk.model_dim for d in vk.skip_norm_dims):
                     raise ContractError(
                         f"{where}: skip_norm_dims {vk.skip_norm_dims} outside 0..{vk.model_dim - 1}"
@@ -266,7 +270,7 @@ class Embodiment:
 
     def _stats_for(self, vk: VectorKey, stats: Mapping[str, Mapping[str, Any]], group: str) -> dict | None:
         """Stats of one declared vector key in model space (after slicing, 6D and relative transforms)."""
-        if vk.norm in ("identity", "fixed"):
+        if vk.norm in ("identity", "fixed", "fixed_galaxea"):
             return None
         tag = vk.stats_tag(group)
         if tag in stats:  # already in model space (a saved policy directory, model_space_stats)
@@ -305,7 +309,7 @@ class Embodiment:
             )
         x = x[..., vk.start : vk.start + vk.dim]
         ref = None if vk.relative_to is None or ref_raw is None else self._ref_slice(vk, ref_raw, x.ndim)
-        return to_model(x, vk.rotation, vk.rot_start, ref, vk.relative_mode)
+        return to_model(x, vk.rotation, vk.rot_start, ref, vk.relative_mode, vk.rot6d)
 
     def from_model_space(self, vk: VectorKey, m: Tensor, ref_raw: Tensor | None = None) -> Tensor:
         """Inverse of :meth:`to_model_space` (unnormalized model values -> raw dataset slice)."""
@@ -316,7 +320,7 @@ class Embodiment:
                     f"{self.name}: decoding relative action {vk.key!r} needs state {vk.relative_to!r}"
                 )
             ref = self._ref_slice(vk, ref_raw, m.ndim)
-        return from_model(m, vk.rotation, vk.rot_start, ref, vk.relative_mode)
+        return from_model(m, vk.rotation, vk.rot_start, ref, vk.relative_mode, vk.rot6d)
 
     def _ref_slice(self, vk: VectorKey, ref_raw: Tensor, ndim: int) -> Tensor:
         s = vk.start if vk.ref_start is None else vk.ref_start

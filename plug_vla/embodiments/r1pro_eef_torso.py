@@ -11,15 +11,25 @@ GalaxeaVLA's processor for this schema, mirrored here: actions relative to the c
 minus state), poses to 6D, min/max normalization with one set of stats per chunk step
 (``use_stepwise_action_norm``), and the grippers' "0/100" exception: a fixed 0..100 range mapped to
 [-1, 1] instead of data stats. Chunks of 32 actions (``action_size: 32``).
+
+``convention: g0tiny`` is exactly what G0Tiny (GalaxeaVLA 55d09c8) was trained with, so an imported
+G0Tiny checkpoint reads and writes the same numbers: 6D as the first two ROWS of R (pytorch3d's
+layout; the default here is columns), q01/q99 -> [-1, 1] computed as GalaxeaVLA's LinearNormalizer
+(``q01_q99_galaxea``: a dim whose range is < 1e-4 gets scale 1 and offset -lo), stepwise (32 x dim)
+action stats and global state stats, the fixed 0/100 range for the ACTION grippers only (the state
+grippers keep their q01/q99 stats). The order of the transforms is GalaxeaVLA's: relative pose
+``inv(T_state) @ T_action`` and relative torso first, then 6D of the action and state poses, then
+normalization, concatenated to 24 dims; decode runs them backwards with the current state.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 from plug_vla.embodiments.base import CameraKey, Embodiment, EmbodimentConfig, VectorKey
-from plug_vla.embodiments.transforms import NormMode
+from plug_vla.embodiments.transforms import NormMode, Rot6DLayout
 
 ARMS = ("left", "right")
 
@@ -35,6 +45,17 @@ class R1ProEefTorsoConfig(EmbodimentConfig):
     relative_pose: bool = True  # eef pose actions relative to the current eef pose (SE(3))
     relative_torso: bool = True  # torso actions as offsets from the current torso joints
     stepwise_action_norm: bool = True
+    rot6d: Rot6DLayout = "columns"  # which two vectors of R the 6D holds ("rows": GalaxeaVLA)
+    state_gripper_norm: NormMode | None = None  # None: the fixed gripper_range, as the action grippers
+    # "g0tiny": G0Tiny's conventions (module docstring); overrides norm, rot6d and the gripper modes
+    convention: Literal["plug_vla", "g0tiny"] = "plug_vla"
+
+    def __post_init__(self) -> None:
+        if self.convention == "g0tiny":
+            self.norm = "q01_q99_galaxea"
+            self.rot6d = "rows"
+            self.state_gripper_norm = "q01_q99_galaxea"
+            self.stepwise_action_norm = True
 
 
 class R1ProEefTorso(Embodiment):
@@ -52,6 +73,8 @@ class R1ProEefTorso(Embodiment):
         c, sp = self.config, self.config.state_prefix
         step = action and c.stepwise_action_norm
         grip = tuple(float(v) for v in c.gripper_range)
+        fixed = "fixed_galaxea" if c.convention == "g0tiny" else "fixed"
+        grip_norm = fixed if action or c.state_gripper_norm is None else c.state_gripper_norm
         keys: list[VectorKey] = []
         for arm in ARMS:
             rel = f"{sp}{arm}_ee_pose" if action and c.relative_pose else None
@@ -65,9 +88,10 @@ class R1ProEefTorso(Embodiment):
                     relative_to=rel,
                     relative_mode="se3",
                     stepwise=step,
+                    rot6d=c.rot6d,
                 )
             )
-            keys.append(VectorKey(f"{prefix}{arm}_gripper", 1, "fixed", fixed_range=grip))
+            keys.append(VectorKey(f"{prefix}{arm}_gripper", 1, grip_norm, fixed_range=grip))
         rel = f"{sp}torso" if action and c.relative_torso else None
         keys.append(VectorKey(f"{prefix}torso", 4, c.norm, relative_to=rel, stepwise=step))
         return keys

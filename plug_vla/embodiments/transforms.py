@@ -13,7 +13,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
-NormMode = Literal["mean_std", "min_max", "q01_q99", "fixed", "identity"]
+NormMode = Literal[
+    "mean_std",
+    "min_max",
+    "q01_q99",
+    "fixed",
+    "identity",
+    "q01_q99_galaxea",
+    "min_max_galaxea",
+    "fixed_galaxea",
+]
 EPS = 1e-8
 NEEDS: dict[str, tuple[str, ...]] = {
     "mean_std": ("mean", "std"),
@@ -21,7 +30,14 @@ NEEDS: dict[str, tuple[str, ...]] = {
     "q01_q99": ("q01", "q99"),
     "fixed": (),
     "identity": (),
+    "q01_q99_galaxea": ("q01", "q99"),
+    "min_max_galaxea": ("min", "max"),
+    "fixed_galaxea": (),
 }
+# GalaxeaVLA's LinearNormalizer (galaxea_fm/utils/normalizer.py at 55d09c8): ranges below this are
+# "ignored": scale 1 and offset -lo (the value minus its constant), not an error
+GALAXEA_RANGE_TOL = 1e-4
+GALAXEA_MODES = ("q01_q99_galaxea", "min_max_galaxea", "fixed_galaxea")
 
 
 class StatsError(ValueError):
@@ -50,7 +66,7 @@ def check_stats(key: str, stats: Mapping[str, object], mode: NormMode, dim: int)
     if mode == "mean_std" and (out["std"] <= 0).any():
         bad = sorted(set(np.where(out["std"] <= 0)[-1].tolist()))
         raise StatsError(f"stats for {key!r}: zero variance in dims {bad} (std {out['std'].tolist()})")
-    lo_hi = {"min_max": ("min", "max"), "q01_q99": ("q01", "q99")}.get(mode)
+    lo_hi = {"min_max": ("min", "max"), "q01_q99": ("q01", "q99")}.get(mode)  # galaxea modes: tolerated
     if lo_hi and (out[lo_hi[1]] - out[lo_hi[0]] <= 0).any():
         bad = sorted(set(np.where(out[lo_hi[1]] - out[lo_hi[0]] <= 0)[-1].tolist()))
         raise StatsError(f"stats for {key!r}: zero range in dims {bad} ({lo_hi[0]}..{lo_hi[1]})")
@@ -65,6 +81,11 @@ class Normalizer:
     ``fixed`` uses a constant range instead of data stats (GalaxeaVLA's "0/100" gripper exception:
     a gripper whose dataset range is degenerate still maps its physical range onto [-1, 1]).
     Stats of shape (H, D) normalize each chunk step separately (stepwise action normalization).
+
+    ``*_galaxea`` modes are GalaxeaVLA's ``SingleFieldLinearNormalizer`` as it computes it (G0Tiny's
+    checkpoints were trained with it): ``x * scale + offset`` with ``scale = 2 / (hi - lo)`` and
+    ``offset = -1 - scale * lo`` in float32, and a dim whose range is below 1e-4 gets scale 1 and
+    offset ``-lo`` instead of an error; the inverse is ``(x - offset) / scale``.
     """
 
     def __init__(
@@ -78,6 +99,10 @@ class Normalizer:
     ) -> None:
         self.key, self.mode, self.dim = key, mode, dim
         shift, scale = np.zeros(dim), np.ones(dim)
+        self.galaxea = mode in GALAXEA_MODES
+        if self.galaxea:
+            self._init_galaxea(mode, stats, dim, skip_dims, fixed_range)
+            return
         if mode == "fixed":
             if fixed_range is None or len(fixed_range) != 2 or not fixed_range[1] > fixed_range[0]:
                 raise StatsError(
@@ -101,6 +126,39 @@ class Normalizer:
         self.shift = torch.as_tensor(shift, dtype=torch.float32)
         self.scale = torch.as_tensor(np.maximum(scale, EPS), dtype=torch.float32)
 
+    def _init_galaxea(
+        self,
+        mode: NormMode,
+        stats: Mapping[str, object] | None,
+        dim: int,
+        skip_dims: tuple[int, ...],
+        fixed_range: tuple[float, float] | None,
+    ) -> None:
+        if mode == "fixed_galaxea":
+            if fixed_range is None or len(fixed_range) != 2:
+                raise StatsError(f"{self.key!r}: fixed_galaxea normalization needs fixed_range=(lo, hi)")
+            lo = torch.full((dim,), float(fixed_range[0]), dtype=torch.float32)
+            hi = torch.full((dim,), float(fixed_range[1]), dtype=torch.float32)
+        else:
+            if stats is None:
+                raise StatsError(f"no normalization stats for {self.key!r} ({mode})")
+            s = check_stats(self.key, stats, mode, dim)
+            names = ("q01", "q99") if mode == "q01_q99_galaxea" else ("min", "max")
+            lo = torch.as_tensor(s[names[0]], dtype=torch.float32)
+            hi = torch.as_tensor(s[names[1]], dtype=torch.float32)
+        rng = hi - lo
+        ignore = rng < GALAXEA_RANGE_TOL
+        rng = torch.where(ignore, torch.full_like(rng, 2.0), rng)
+        mul = 2.0 / rng
+        add = -1.0 - mul * lo
+        add = torch.where(ignore, 0.0 - lo, add)
+        for d in skip_dims:
+            mul[..., d], add[..., d] = 1.0, 0.0
+        # stored as shift/scale of the other modes' form is not exact in float32: keep GalaxeaVLA's own
+        self.mul, self.add = mul, add
+        self.stepwise = mul.ndim == 2
+        self.shift, self.scale = add, mul
+
     def _params(self, x: Tensor) -> tuple[Tensor, Tensor]:
         shift, scale = self.shift.to(x.device, x.dtype), self.scale.to(x.device, x.dtype)
         if self.stepwise:
@@ -115,10 +173,14 @@ class Normalizer:
 
     def __call__(self, x: Tensor) -> Tensor:
         shift, scale = self._params(x)
+        if self.galaxea:  # shift/scale hold GalaxeaVLA's offset/scale
+            return x * scale + shift
         return (x - shift) / scale
 
     def inverse(self, x: Tensor) -> Tensor:
         shift, scale = self._params(x)
+        if self.galaxea:
+            return (x - shift) / scale
         return x * scale + shift
 
 
@@ -217,18 +279,27 @@ def matrix_to_euler_xyz(m: Tensor) -> Tensor:
     return torch.stack([roll, pitch, yaw], -1)
 
 
-def matrix_to_6d(m: Tensor) -> Tensor:
-    """The first two columns of R, flattened (Zhou et al. 2019): continuous, unlike quaternions."""
+Rot6DLayout = Literal["columns", "rows"]
+"""Which two vectors of R a 6D rotation holds: ``columns`` (Zhou et al. 2019, plug_vla's default) or
+``rows`` (pytorch3d's ``matrix_to_rotation_6d``, used by GalaxeaVLA / G0Tiny). The same six numbers
+describe R under one layout and R^T under the other."""
+
+
+def matrix_to_6d(m: Tensor, layout: Rot6DLayout = "columns") -> Tensor:
+    """The first two columns (or rows) of R, flattened: continuous, unlike quaternions."""
+    if layout == "rows":
+        return torch.cat([m[..., 0, :], m[..., 1, :]], -1)
     return torch.cat([m[..., :, 0], m[..., :, 1]], -1)
 
 
-def rot6d_to_matrix(d: Tensor) -> Tensor:
+def rot6d_to_matrix(d: Tensor, layout: Rot6DLayout = "columns") -> Tensor:
+    """Gram-Schmidt of the two 6D vectors into R's first two columns (or rows); the third is their cross."""
     a1, a2 = d[..., :3], d[..., 3:6]
     b1 = a1 / a1.norm(dim=-1, keepdim=True).clamp_min(EPS)
     b2 = a2 - (b1 * a2).sum(-1, keepdim=True) * b1
     b2 = b2 / b2.norm(dim=-1, keepdim=True).clamp_min(EPS)
     b3 = torch.cross(b1, b2, dim=-1)
-    return torch.stack([b1, b2, b3], -1)
+    return torch.stack([b1, b2, b3], -2 if layout == "rows" else -1)
 
 
 RotationRepr = Literal["quat_xyzw", "quat_wxyz", "axis_angle", "euler_xyz", "matrix"]
@@ -259,12 +330,12 @@ def from_matrix(m: Tensor, repr: RotationRepr) -> Tensor:
     return m.reshape(*m.shape[:-2], 9)
 
 
-def to_6d(x: Tensor, repr: RotationRepr) -> Tensor:
-    return matrix_to_6d(to_matrix(x, repr))
+def to_6d(x: Tensor, repr: RotationRepr, layout: Rot6DLayout = "columns") -> Tensor:
+    return matrix_to_6d(to_matrix(x, repr), layout)
 
 
-def from_6d(d: Tensor, repr: RotationRepr) -> Tensor:
-    return from_matrix(rot6d_to_matrix(d), repr)
+def from_6d(d: Tensor, repr: RotationRepr, layout: Rot6DLayout = "columns") -> Tensor:
+    return from_matrix(rot6d_to_matrix(d, layout), repr)
 
 
 # --- relative actions (absolute target <-> offset from the current state), rotation as 6D ------
@@ -283,6 +354,7 @@ def to_model(
     rot_start: int = 0,
     ref: Tensor | None = None,
     mode: RelativeMode = "delta",
+    layout: Rot6DLayout = "columns",
 ) -> Tensor:
     """Raw vector -> model space (before normalization): rotation to 6D, optionally relative to ``ref``.
 
@@ -305,7 +377,7 @@ def to_model(
             a = a - ra
         b = b - rb
         r = rr_t @ r
-    return torch.cat([a, matrix_to_6d(r), b], -1)
+    return torch.cat([a, matrix_to_6d(r, layout), b], -1)
 
 
 def from_model(
@@ -314,11 +386,13 @@ def from_model(
     rot_start: int = 0,
     ref: Tensor | None = None,
     mode: RelativeMode = "delta",
+    layout: Rot6DLayout = "columns",
 ) -> Tensor:
     """Exact inverse of :func:`to_model` (6D is re-orthonormalized, so any 6D decodes to a rotation)."""
     if repr is None:
         return m if ref is None else m + ref
-    a, r, b = m[..., :rot_start], rot6d_to_matrix(m[..., rot_start : rot_start + 6]), m[..., rot_start + 6 :]
+    a, b = m[..., :rot_start], m[..., rot_start + 6 :]
+    r = rot6d_to_matrix(m[..., rot_start : rot_start + 6], layout)
     if ref is not None:
         ra, rr, rb = _split(ref, repr, rot_start)
         if mode == "se3":

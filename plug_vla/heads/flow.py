@@ -10,7 +10,9 @@ backbone prefix. Two knobs decide how:
 - ``pattern``: ``"joint"`` layers attend to [prefix K/V, suffix K/V] at once (pi0's shared
   attention); ``"cross_self"`` alternates cross-attention to the prefix only (even layers) with
   self-attention over the suffix only (odd layers); ``"smolvla"`` is lerobot SmolVLA's expert
-  exactly (0.6.1, ``attention_mode="cross_attn"``), see below.
+  exactly (0.6.1, ``attention_mode="cross_attn"``), see below; ``"g0tiny"`` is GalaxeaVLA G0Tiny's
+  expert exactly (joint soft-capped attention with every backbone layer, the state through the
+  expert, flow from t = 0 to 1): ``plug_vla/heads/flow_g0tiny.py`` has it and says how.
 
 Either way the prefix K/V projections run once per ``sample`` (``prefix_kv``) and every denoising
 step reuses them. Flow matching follows openpi: ``x_t = t * noise + (1 - t) * actions``, velocity
@@ -62,7 +64,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {"horizon": 8, "width": 32, "depth": 2, "heads": 2, "head_dim": 16, "mlp_dim": 64},
     # README demo on a 2-core CPU (plug_vla/recipes/head/flow.yaml): about OFT's demo size
     "demo": {"width": 128, "depth": 4, "heads": 4, "head_dim": 32, "mlp_dim": 512},
-    # GalaxeaVLA G0Tiny: SmolVLM2-500M backbone, 720-wide 16-layer expert, 32-step chunks, 10 steps
+    # GalaxeaVLA G0Tiny (configs/model/vla/g0tiny.yaml at 55d09c8): 720-wide 16-layer expert joined
+    # with the 16 SmolVLM2 layers of the backbone's "g0tiny" prefix, 32-step chunks, 10 Euler steps
     "g0tiny": {
         "horizon": 32,
         "width": 720,
@@ -71,8 +74,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         "head_dim": 64,
         "mlp_dim": 2048,
         "attend": "layer_kv",
-        "pattern": "smolvla",
+        "pattern": "g0tiny",
         "kv_heads": 5,
+        "rope_base": 100_000.0,
+        "norm_eps": 1e-5,
+        "num_steps": 10,
+        "decoder_layers": 2,
     },
     # LeRobot SmolVLA: same expert, 50-step chunks
     "smolvla": {
@@ -110,11 +117,14 @@ class FlowConfig:
     head_dim: int = 128
     mlp_dim: int = 4096
     attend: Literal["tokens", "layer_kv"] = "tokens"
-    pattern: Literal["joint", "cross_self", "smolvla"] = "joint"
-    kv_heads: int | None = None  # "smolvla": the backbone's K/V heads (None: backbone_kv_dim // head_dim)
+    pattern: Literal["joint", "cross_self", "smolvla", "g0tiny"] = "joint"
+    kv_heads: int | None = (
+        None  # "smolvla"/"g0tiny": the backbone's K/V heads (None: backbone_kv_dim // head_dim)
+    )
     self_attn_every: int = 2  # "smolvla": joint layers where source_layer % self_attn_every == 0
     norm_eps: float = 1e-5  # "smolvla": RMSNorm epsilon (the backbone LM's rms_norm_eps)
-    rope_base: float = 10_000.0  # "smolvla": lerobot's apply_rope max_wavelength
+    rope_base: float = 10_000.0  # "smolvla": lerobot's apply_rope max_wavelength; "g0tiny": 100000
+    decoder_layers: int = 2  # "g0tiny": the action decoder's Linear layers
     min_period: float = 4e-3  # sine-cosine time code periods
     max_period: float = 4.0
     num_steps: int = 10
@@ -325,8 +335,12 @@ class FlowHead(Head):
         nb = max(spec.backbone_layers, 1)
         self.source_layer = [i * nb // c.depth for i in range(c.depth)]
         self.smolvla = c.pattern == "smolvla"
+        self.g0tiny = c.pattern == "g0tiny"
         if self.smolvla:
             self._init_smolvla(c, spec)
+            return
+        if self.g0tiny:
+            self._init_g0tiny(c, spec)
             return
         if c.pattern == "joint":
             kinds = ["joint"] * c.depth
@@ -373,6 +387,35 @@ class FlowHead(Head):
         self.register_buffer(
             "causal", torch.ones(c.horizon, c.horizon, dtype=torch.bool).tril(), persistent=False
         )
+
+    def _init_g0tiny(self, c: FlowConfig, spec: HeadSpec) -> None:
+        from plug_vla.heads.flow_g0tiny import G0TinyExpert
+
+        if not self.wants_layer_kv:
+            raise ContractError("flow pattern 'g0tiny' joins the backbone's layer K/V: set attend='layer_kv'")
+        kvh = c.kv_heads or spec.backbone_kv_dim // c.head_dim
+        if kvh * c.head_dim != spec.backbone_kv_dim or c.heads % kvh:
+            raise ContractError(
+                f"flow pattern 'g0tiny': kv_heads {kvh} x head_dim {c.head_dim} must equal the backbone's "
+                f"K/V width {spec.backbone_kv_dim} and divide heads {c.heads}"
+            )
+        if spec.backbone_layers != c.depth:
+            raise ContractError(
+                f"flow pattern 'g0tiny' joins expert layer i with backbone layer i: depth {c.depth} must equal "
+                f"the backbone's {spec.backbone_layers} layers (set backbone.layers or head.depth)"
+            )
+        if c.decoder_layers < 1:
+            raise ContractError(f"flow: decoder_layers must be >= 1, got {c.decoder_layers}")
+        c.kv_heads = kvh
+        self.expert = G0TinyExpert(c, spec.action_dim, spec.state_dim)
+
+    def g0tiny_context(self, features: Features, state: Tensor) -> Any:
+        if len(features.layer_kv) != self.spec.backbone_layers:
+            raise ContractError(
+                f"flow head expects K/V of {self.spec.backbone_layers} backbone layers, "
+                f"Features.layer_kv has {len(features.layer_kv)} (encode with want_layer_kv=True)"
+            )
+        return self.expert.context(features.layer_kv, features.mask, state)
 
     # -- pattern "smolvla" -------------------------------------------------------------------------
     def smolvla_context(self, features: Features, state: Tensor) -> SmolVLAContext:
@@ -448,6 +491,10 @@ class FlowHead(Head):
     def loss(self, features: Features, obs: Observation, target: ActionTarget) -> HeadLoss:
         a = target.actions
         b = a.shape[0]
+        if self.g0tiny:
+            v, u = self.expert.flow_loss_terms(a, self.g0tiny_context(features, obs.state))
+            loss = masked_mean(F.mse_loss(v.float(), u.float(), reduction="none"), target)
+            return HeadLoss(loss, {"flow_mse": loss.detach()})
         noise = torch.randn_like(a)
         c = self.config
         t = beta_sample((b,), c.time_alpha, c.time_beta, a.device) * (1.0 - c.time_min) + c.time_min
@@ -477,6 +524,14 @@ class FlowHead(Head):
         dev = features.tokens.device
         x = noise if noise is not None else torch.randn(b, h, d, generator=generator, device=dev)
         x = x.float()
+        if self.g0tiny:
+            ctx0 = self.g0tiny_context(features, obs.state)
+            if prefix_actions is not None and prefix_weights is not None:
+                w0 = as_step_weights(prefix_weights.to(dev), b, h)
+                out = self.expert.flow_sample(x, ctx0, prefix_actions.to(dev).float(), w0)
+            else:
+                out = self.expert.flow_sample(x, ctx0)
+            return ActionChunk(actions=out, normalized=True)
         if self.smolvla:
             ctx = self.smolvla_context(features, obs.state)
         else:
