@@ -123,6 +123,7 @@ def plot(run_dir: Path, table: dict[str, Any], out: Path) -> Path | None:
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     from plug_vla.compose.recipes import compose_recipe, resolve
     from plug_vla.evaluation.evaluate import Job, format_table, run_jobs, save_records, success_table
+    from plug_vla.heads.chunking import ChunkExecution
     from plug_vla.training.train import train
 
     t0 = time.perf_counter()
@@ -168,7 +169,11 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         policy_dir=policy_dir,
         workers=cfg.workers,
         desc="demo eval",
-        replan_every=recipe.get("eval", {}).get("replan_every"),
+        chunking=ChunkExecution.from_options(
+            recipe.get("eval", {}).get("chunking"),
+            recipe.get("eval", {}).get("replan_every"),
+            "eval.chunking",
+        ),
     )
     save_records(recs, out / "eval")
     table = success_table(recs)

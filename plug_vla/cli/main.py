@@ -213,6 +213,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         policy_dir = Path(args.policy_dir)
     kv = _kv(overrides)
+    # chunking.mode=ensemble chunking.execute=1 ...: plug_vla.heads.chunking.ChunkExecution's fields
+    chunk_node = {k.removeprefix("chunking."): v for k, v in kv.items() if k.startswith("chunking.")}
+    kv = {k: v for k, v in kv.items() if not k.startswith("chunking.")}
     sim_node: dict[str, Any] = {}
     opts = {k: v for k, v in kv.items() if k in EVAL_KEYS}
     for k, v in kv.items():
@@ -264,32 +267,36 @@ def cmd_eval(args: argparse.Namespace) -> int:
             task = int(only_task) if only_task is not None else tasks[i % len(tasks)]
             vid = str(out / f"{actor}_ep{i:03d}.mp4") if i < n_video else None
             jobs.append(Job(seed=seed0 + i, task=task, actor=actor, video=vid))
-    replan = opts.get("replan_every")
-    if replan is None and policy is not None and policy.meta:
-        # the interval the recipe trained for and evaluated with (eval.replan_every), not the whole chunk
-        replan = (policy.meta.recipe.get("eval") or {}).get("replan_every")
-    replan = int(replan) if replan else None
+    from plug_vla.heads.chunking import ChunkExecution
+
+    recipe_eval = (policy.meta.recipe.get("eval") or {}) if policy is not None and policy.meta else {}
+    # the interval the recipe trained for and evaluated with (eval.replan_every), not the whole chunk
+    replan = opts.get("replan_every", recipe_eval.get("replan_every"))
+    chunking = ChunkExecution.from_options(
+        {**(recipe_eval.get("chunking") or {}), **chunk_node}, int(replan) if replan else None
+    )
     if policy is not None:
-        k = replan or policy.head.horizon
         src = (
-            "replan_every="
+            "chunking.*="
+            if chunk_node
+            else "replan_every="
             if "replan_every" in opts
-            else "the recipe's eval.replan_every"
-            if replan
-            else "the chunk"
+            else "the recipe's eval section"
+            if recipe_eval.get("chunking") or recipe_eval.get("replan_every")
+            else "the default"
         )
-        print(f"replanning every {k} of the {policy.head.horizon} actions of a chunk ({src})")
+        print(f"{chunking.describe(policy.head.horizon)} ({src})")
     if args.server:
         if policy is None:
             raise ConfigError("--server needs a policy directory (its embodiment and horizon)")
         from plug_vla.serve.client import RemotePolicy
 
         remote = RemotePolicy(args.server, embodiment=policy.embodiment, horizon=policy.head.horizon)
-        recs = run_jobs(jobs, sim_node, policy=remote, workers=0, replan_every=replan)
+        recs = run_jobs(jobs, sim_node, policy=remote, workers=0, chunking=chunking)
     else:
         workers = int(opts.get("workers", 0))
         recs = run_jobs(
-            jobs, sim_node, policy=policy, policy_dir=policy_dir, workers=workers, replan_every=replan
+            jobs, sim_node, policy=policy, policy_dir=policy_dir, workers=workers, chunking=chunking
         )
     save_records(recs, out)
     if any(r.suite for r in recs):

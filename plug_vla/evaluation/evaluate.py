@@ -1,7 +1,8 @@
 """Closed-loop evaluation in any registered simulator: records, videos, success tables.
 
-An *actor* turns an observation into one raw action: the trained policy (replanning every k
-steps of its chunk), the simulator's scripted expert, or a zero-action baseline. Conditions used
+An *actor* turns an observation into one raw action: the trained policy (its chunks executed as
+``ChunkExecution`` says: replanning every k steps, temporal ensembling or real-time chunking), the
+simulator's scripted expert, or a zero-action baseline. Conditions used
 as controls (blanked cameras, another instruction) are actors too, so every number is produced by
 the same loop on the same seeds.
 """
@@ -23,6 +24,7 @@ import numpy as np
 
 from plug_vla.core.config import bind
 from plug_vla.core.registry import SIMS
+from plug_vla.heads.chunking import ChunkExecution
 from plug_vla.sims.base import SimEnv, StepInfo
 
 log = logging.getLogger(__name__)
@@ -50,6 +52,10 @@ class EpisodeRecord:
     # "timeout" (the sim's own step cap), "env_done" (the sim ended it, no reason given) or
     # "step_cap" (the runner's max_steps ran out first)
     ended: str = ""
+    chunks: int = 0  # chunks the policy predicted in this episode
+    invalid_chunks: int = (
+        0  # of those, chunks the head flagged invalid (a FAST sequence that does not decode)
+    )
 
 
 def write_mp4(frames: Sequence[np.ndarray], path: Path, fps: float) -> Path:
@@ -112,7 +118,15 @@ class ZeroActor(Actor):
 
 
 class PolicyActor(Actor):
-    """Runs a VLAPolicy: predict a chunk, execute ``replan_every`` of its actions, replan.
+    """Runs a VLAPolicy through a ``ChunkExecutor``: replan every k, temporal ensembling or RTC.
+
+    ``chunking`` is the typed option (an int is ``replan`` every that many actions, None the whole
+    chunk). The executor works on raw actions in the dataset layout, so ensembling averages what
+    the robot would be sent (componentwise: fine for positions and joints, an approximation for a
+    quaternion). For RTC the old chunk's unexecuted actions go back to model space against the
+    CURRENT state before they are inpainted, so relative actions stay relative to the state the new
+    chunk is predicted from. ``chunks`` / ``invalid_chunks`` count predictions and those the head
+    flagged invalid (``ActionChunk.valid``; a FAST head then returns its fallback).
 
     ``blank_cameras`` zeroes every image the policy sees; ``instruction_for`` maps the episode's
     instruction to the one the policy is told (the "other instruction" control).
@@ -121,33 +135,90 @@ class PolicyActor(Actor):
     def __init__(
         self,
         policy: Any,
-        replan_every: int | None = None,
+        chunking: ChunkExecution | int | None = None,
         blank_cameras: bool = False,
         instruction_for: Callable[[SimEnv], str] | None = None,
         name: str = "policy",
     ) -> None:
         self.policy = policy
-        self.replan_every = replan_every or policy.head.horizon
+        if not isinstance(chunking, ChunkExecution):
+            chunking = ChunkExecution(execute=chunking or None)
+        self.chunking = chunking
+        self.horizon = int(policy.head.horizon)
+        self.in_process = hasattr(policy, "predict_chunk") and hasattr(policy, "embodiment")
+        if chunking.mode == "rtc" and not self.in_process:
+            raise ValueError(
+                "chunking.mode=rtc inpaints the previous chunk inside the head: it needs the policy "
+                "in this process (not --server); use replan or ensemble with a server"
+            )
+        self.replan_every = chunking.steps(self.horizon)
+        self.executor = chunking.executor(self._predict, self.horizon)
         self.blank = blank_cameras
         self.instruction_for = instruction_for
         self.name = name
-        self._queue: list[np.ndarray] = []
         self.told = ""
+        self.chunks = self.invalid_chunks = 0
 
     def reset(self, env: SimEnv) -> None:
-        self._queue = []
+        self.executor.reset()
+        self.chunks = self.invalid_chunks = 0
+        reset_head = getattr(self.policy.head, "reset", None)
+        if callable(reset_head):  # a FAST head's held fallback action belongs to one episode
+            reset_head()
         self.told = self.instruction_for(env) if self.instruction_for else env.instruction
 
+    def _predict(self, obs: dict[str, Any], prefix: Any, weights: Any) -> Any:
+        import torch
+
+        seen = dict(obs)
+        if self.blank:
+            for c in self.policy.embodiment.cameras():
+                if c.key in seen:
+                    seen[c.key] = np.zeros_like(seen[c.key])
+        self.chunks += 1
+        if not self.in_process:  # a RemotePolicy: raw actions only
+            raw = self.policy.predict_action(seen, self.told)
+            return torch.as_tensor(np.asarray(raw, dtype=np.float32))[None]
+        emb = self.policy.embodiment
+        state_raw = {k.key: np.asarray(seen[k.key])[None] for k in emb.state_keys() if k.key in seen}
+        kw: dict[str, Any] = {}
+        if prefix is not None:
+            kw = {"prefix_actions": self._to_model(prefix, state_raw), "prefix_weights": weights}
+        was_training = self.policy.training
+        if was_training:
+            self.policy.eval()
+        chunk = self.policy.predict_chunk(emb.encode_env(seen, self.told), **kw)
+        if was_training:
+            self.policy.train()
+        if chunk.valid is not None:
+            self.invalid_chunks += int((~chunk.valid.bool()).sum())
+        return torch.as_tensor(emb.decode(chunk, state_raw), dtype=torch.float32)
+
+    def _to_model(self, raw: Any, state_raw: dict[str, np.ndarray]) -> Any:
+        """Raw actions (1, H, raw_dim) in decode's layout -> the head's normalized model space."""
+        import torch
+
+        emb = self.policy.embodiment
+        per_key: dict[str, Any] = {}
+        i = 0
+        for vk in emb.action_keys():
+            width = vk.start + vk.dim
+            cur = per_key.get(vk.key)
+            if cur is None:
+                cur = torch.zeros(*raw.shape[:-1], width)
+            elif cur.shape[-1] < width:
+                cur = torch.nn.functional.pad(cur, (0, width - cur.shape[-1]))
+            cur[..., vk.start : vk.start + vk.dim] = raw[..., i : i + vk.dim].float().cpu()
+            per_key[vk.key] = cur
+            i += vk.dim
+        states = {k: torch.as_tensor(v).float() for k, v in state_raw.items()}
+        need = {vk.relative_to for vk in emb.action_keys() if vk.relative_to} - set(states)
+        if need & set(emb.derived_keys()):  # actions relative to a derived state (an FK pose)
+            states = {k: torch.as_tensor(v).float() for k, v in emb.derive(states).items()}
+        return emb.normalize_actions(per_key, states)
+
     def act(self, env: SimEnv, obs: dict[str, Any]) -> np.ndarray:
-        if not self._queue:
-            seen = dict(obs)
-            if self.blank:
-                for c in self.policy.embodiment.cameras():
-                    if c.key in seen:
-                        seen[c.key] = np.zeros_like(seen[c.key])
-            chunk = self.policy.predict_action(seen, self.told)
-            self._queue = list(chunk[: self.replan_every])
-        return np.asarray(self._queue.pop(0), dtype=np.float32)
+        return np.asarray(self.executor(obs)[0].numpy(), dtype=np.float32)
 
 
 def other_instruction(env: SimEnv) -> str:
@@ -218,6 +289,8 @@ def run_episode(
         suite=getattr(env, "suite_name", None),
         subtask_steps=first,
         ended=end_reason(success, info),
+        chunks=int(getattr(actor, "chunks", 0)),
+        invalid_chunks=int(getattr(actor, "invalid_chunks", 0)),
     )
     if video_path is not None and frames:
         write_mp4(frames, video_path, env.fps)
@@ -255,7 +328,7 @@ class Job:
     init_state: Any = None  # passed to env.reset (LIBERO: an official episode index)
 
 
-def build_actor(kind: str, policy: Any, env: SimEnv, replan_every: int | None) -> Actor:
+def build_actor(kind: str, policy: Any, env: SimEnv, chunking: ChunkExecution | int | None) -> Actor:
     if kind == "expert":
         return ExpertActor()
     if kind == "zero":
@@ -268,11 +341,11 @@ def build_actor(kind: str, policy: Any, env: SimEnv, replan_every: int | None) -
     if policy is None:
         raise ValueError(f"actor {kind!r} needs a policy")
     if kind == "policy":
-        return PolicyActor(policy, replan_every)
+        return PolicyActor(policy, chunking)
     if kind == "blank":
-        return PolicyActor(policy, replan_every, blank_cameras=True, name="blank")
+        return PolicyActor(policy, chunking, blank_cameras=True, name="blank")
     if kind == "other_instruction":
-        return PolicyActor(policy, replan_every, instruction_for=other_instruction, name="other_instruction")
+        return PolicyActor(policy, chunking, instruction_for=other_instruction, name="other_instruction")
     raise ValueError(f"unknown actor {kind!r}")
 
 
@@ -284,14 +357,14 @@ def _run_jobs(
     policy: Any,
     sim_node: dict[str, Any],
     jobs: list[Job],
-    replan_every: int | None,
+    chunking: ChunkExecution | int | None,
     progress: Callable[[EpisodeRecord], None] | None = None,
 ) -> list[EpisodeRecord]:
     env = make_sim(sim_node)
     out = []
     try:
         for j in jobs:
-            actor = build_actor(j.actor, policy, env, replan_every)
+            actor = build_actor(j.actor, policy, env, chunking)
             video = Path(j.video) if j.video else None
             rec = run_episode(env, actor, j.seed, j.task, video, init_state=j.init_state)
             rec.job = j.index
@@ -303,8 +376,10 @@ def _run_jobs(
     return out
 
 
-def _worker(args: tuple[str | None, dict, list[Job], int | None, Any]) -> list[EpisodeRecord]:
-    policy_dir, sim_node, jobs, replan_every, queue = args
+def _worker(
+    args: tuple[str | None, dict, list[Job], ChunkExecution | int | None, Any],
+) -> list[EpisodeRecord]:
+    policy_dir, sim_node, jobs, chunking, queue = args
     import torch
 
     torch.set_num_threads(1)
@@ -313,7 +388,7 @@ def _worker(args: tuple[str | None, dict, list[Job], int | None, Any]) -> list[E
         from plug_vla.evaluation.lerobot_policy import load_eval_policy
 
         policy = load_eval_policy(policy_dir)  # a plug_vla or a lerobot policy directory
-    return _run_jobs(policy, sim_node, jobs, replan_every, progress=queue.put if queue is not None else None)
+    return _run_jobs(policy, sim_node, jobs, chunking, progress=queue.put if queue is not None else None)
 
 
 def run_jobs(
@@ -325,8 +400,13 @@ def run_jobs(
     replan_every: int | None = None,
     desc: str = "eval",
     show_progress: bool = True,
+    chunking: ChunkExecution | None = None,
 ) -> list[EpisodeRecord]:
-    """Run episodes in-process (workers=0) or in worker processes that load the policy directory."""
+    """Run episodes in-process (workers=0) or in worker processes that load the policy directory.
+
+    ``chunking`` says how the policy's chunks are executed; without it, ``replan_every`` actions of
+    each chunk run before the next prediction (None: the whole chunk)."""
+    plan: ChunkExecution | int | None = chunking if chunking is not None else replan_every
     from tqdm import tqdm
 
     for i, j in enumerate(jobs):
@@ -339,7 +419,7 @@ def run_jobs(
 
     try:
         if workers <= 0 or len(jobs) <= 1:
-            return _run_jobs(policy, sim_node, jobs, replan_every, tick)
+            return _run_jobs(policy, sim_node, jobs, plan, tick)
         if policy is not None and policy_dir is None:
             raise ValueError("worker processes load the policy from its directory: pass policy_dir")
         ctx = mp.get_context("spawn")
@@ -347,9 +427,7 @@ def run_jobs(
         queue = manager.Queue()
         shards = [jobs[i::workers] for i in range(workers)]
         args = [
-            (None if policy_dir is None else str(policy_dir), sim_node, s, replan_every, queue)
-            for s in shards
-            if s
+            (None if policy_dir is None else str(policy_dir), sim_node, s, plan, queue) for s in shards if s
         ]
         with ctx.Pool(len(args)) as pool:
             res = pool.map_async(_worker, args)
@@ -387,6 +465,8 @@ def success_table(records: Iterable[EpisodeRecord]) -> dict[str, dict[str, Any]]
             "per_instruction": {k: float(np.mean(v)) for k, v in sorted(per.items())},
             "per_instruction_n": {k: len(v) for k, v in sorted(per.items())},
             "ended": dict(sorted(Counter(r.ended for r in recs if r.ended).items())),
+            "chunks": int(sum(r.chunks for r in recs)),
+            "invalid_chunks": int(sum(r.invalid_chunks for r in recs)),
         }
     return table
 
@@ -400,6 +480,8 @@ def format_table(table: dict[str, dict[str, Any]], labels: dict[str, str] | None
             lines.append(f"  {instr[:42]:<42} {row['per_instruction_n'][instr]:>8} {100 * rate:>7.1f}%")
         if row.get("ended"):
             lines.append("  ended: " + ", ".join(f"{k} {v}" for k, v in row["ended"].items()))
+        if row.get("invalid_chunks"):
+            lines.append(f"  invalid chunks (head fallback): {row['invalid_chunks']} of {row['chunks']}")
     return "\n".join(lines)
 
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -232,15 +232,19 @@ class ChunkExecution:
         names none; ensembling keeps its own default of a prediction every step)."""
         from plug_vla.core.config import ConfigError, bind
 
-        values = dict(node or {})
-        if replan_every and "execute" not in values and values.get("mode", "replan") != "ensemble":
-            values["execute"] = int(replan_every)
         try:
-            return bind(cls, values, where=where)
+            return bind(cls, dict(node or {}), where=where).with_default_execute(replan_every)
         except ConfigError:
             raise
         except ValueError as e:
             raise ConfigError(str(e)) from None
+
+    def with_default_execute(self, replan_every: int | None) -> ChunkExecution:
+        """This option with ``execute`` taken from the older ``replan_every`` where it names none
+        (replan / rtc; ensembling keeps its prediction every step)."""
+        if self.execute is not None or not replan_every or self.mode == "ensemble":
+            return self
+        return replace(self, execute=int(replan_every))
 
     def steps(self, horizon: int) -> int:
         """Actions run per chunk for a head of this horizon (``execute`` or the mode's default)."""

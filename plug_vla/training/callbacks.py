@@ -31,6 +31,7 @@ class SimEvalCallback(L.Callback):
         out_dir: str | Path | None = None,
         replan_every: int | None = None,
         video: bool = True,
+        chunking: Any = None,
     ) -> None:
         if every_n_train_steps <= 0:
             raise ValueError("every_n_train_steps must be positive")
@@ -41,6 +42,9 @@ class SimEvalCallback(L.Callback):
         self.out_dir = Path(out_dir) if out_dir else None
         self.replan_every = replan_every
         self.video = video
+        # a plug_vla.heads.chunking.ChunkExecution (replan_every fills its `execute` where it names
+        # none); None: replanning every replan_every actions
+        self.chunking = chunking
         self.done_steps: list[int] = []
         self.history: list[dict[str, Any]] = []
         self.waits: list[dict[str, Any]] = []  # ranks > 0: each evaluation they waited for (not saved)
@@ -91,6 +95,9 @@ class SimEvalCallback(L.Callback):
                     policy=pl_module,
                     workers=0,
                     replan_every=self.replan_every,
+                    chunking=None
+                    if self.chunking is None
+                    else self.chunking.with_default_execute(self.replan_every),
                     desc=f"sim eval @ {step}",
                     show_progress=False,
                 )

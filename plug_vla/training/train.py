@@ -13,12 +13,13 @@ import logging
 import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from plug_vla.core.config import ConfigError, bind
 from plug_vla.data.datamodule import DataConfig
+from plug_vla.heads.chunking import ChunkExecution
 from plug_vla.training.strategies import check_wrapped, make_strategy
 
 log = logging.getLogger(__name__)
@@ -61,6 +62,9 @@ class EvalConfig:
     every_n_steps: int = 0  # 0 disables SimEvalCallback
     episodes: int = 10
     replan_every: int | None = None
+    # how chunks are executed (replan / ensemble / rtc): plug_vla.heads.chunking.ChunkExecution;
+    # `plug-vla eval` and the demo read it from the policy's recipe as well
+    chunking: ChunkExecution = field(default_factory=ChunkExecution)
     video: bool = True
     seed_offset: int = 1_000_000
 
@@ -413,6 +417,7 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
                 seed_offset=p.eval.seed_offset,
                 out_dir=run_dir / "eval",
                 replan_every=p.eval.replan_every,
+                chunking=p.eval.chunking,
                 video=p.eval.video,
             )
             callbacks.append(sim_eval)
