@@ -78,15 +78,20 @@ def cmd_list(args: argparse.Namespace) -> int:
     kinds = [args.kind] if args.kind else list(KINDS)
     if args.kind == "recipes":
         return cmd_recipes(args)
-    broken = []
+    broken, dups = [], []
     for kind in kinds:
         reg = REGISTRIES[kind]
         if kind == "recipes":
             continue
         entries = reg.load_all()
+        twice = reg.duplicates()
+        dups += [(kind, n, es) for n, es in twice.items()]
         print(f"{kind}:")
         for e in entries:
             status = "" if e.error is None else f"  BROKEN: {type(e.error).__name__}: {e.error}"
+            if e.name in twice:
+                others = ", ".join(o.dist for o in twice[e.name] if o is not e)
+                status += f"  DUPLICATE: also registered by {others} (lookups of {e.name!r} fail)"
             doc = ""
             if e.obj is not None and getattr(e.obj, "__doc__", None):
                 doc = e.obj.__doc__.strip().splitlines()[0][:60]
@@ -95,14 +100,25 @@ def cmd_list(args: argparse.Namespace) -> int:
                 broken.append((kind, e))
         if not entries:
             print("  (none)")
-    if broken:
-        print(f"\n{len(broken)} broken plugin(s) reported above; everything else works.", file=sys.stderr)
+    if broken or dups:
+        print(
+            f"\n{len(broken)} broken plugin(s), {len(dups)} duplicate name(s) reported above; everything "
+            "else works.",
+            file=sys.stderr,
+        )
         from plug_vla.core.registry import strict_mode
 
-        if strict_mode():
+        if strict_mode() and broken:
             k, e = broken[0]
             print(
                 f"error: strict plugin mode: {k} {e.name!r} from {e.dist} failed: {e.error}", file=sys.stderr
+            )
+            return 2
+        if strict_mode():
+            k, n, es = dups[0]
+            print(
+                f"error: strict plugin mode: {k} {n!r} is registered by {' and '.join(e.dist for e in es)}",
+                file=sys.stderr,
             )
             return 2
     return 0
@@ -444,6 +460,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
+        from plug_vla.core.registry import check_plugins, strict_mode
+
+        if strict_mode() and args.fn is not cmd_list:  # list reports them all, then fails
+            check_plugins()
         return int(args.fn(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

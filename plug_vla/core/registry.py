@@ -157,8 +157,10 @@ class Registry[T]:
             return
         try:
             e.obj = e.entry_point.load()
-        except Exception as exc:  # a broken plugin must not take the others down
-            e.error = exc
+        except KeyboardInterrupt:
+            raise  # the user's Ctrl-C, not the plugin's failure
+        except BaseException as exc:  # noqa: BLE001 - sys.exit() at import included: a broken plugin
+            e.error = exc  # must not take the others (or the command) down
             e.error_text = traceback.format_exc(limit=3)
 
     def load_all(self) -> list[Entry]:
@@ -180,6 +182,10 @@ class Registry[T]:
             if e.error is not None
         ]
 
+    def duplicates(self) -> dict[str, list[Entry]]:
+        """Names registered by more than one distribution (each lookup of them fails)."""
+        return {n: es for n, es in self._discover().items() if len(es) > 1}
+
     def check_all(self) -> None:
         """Strict mode: any broken plugin or duplicate in this kind is fatal."""
         bad = self.broken()
@@ -195,6 +201,13 @@ class Registry[T]:
 
 
 KINDS = ("backbones", "heads", "embodiments", "sims", "recipes")
+
+
+def check_plugins() -> None:
+    """``--strict-plugins``: every kind's broken plugins and duplicate names are fatal, whatever the
+    command (this loads every plugin, which a normal run never does)."""
+    for kind in KINDS:
+        REGISTRIES[kind].check_all()
 
 
 @dataclass
