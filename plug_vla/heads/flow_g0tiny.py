@@ -274,14 +274,19 @@ class G0TinyExpert(nn.Module):
             t += step
         return x
 
-    def flow_loss_terms(self, actions: Tensor, ctx: G0TinyContext) -> tuple[Tensor, Tensor]:
-        """(predicted velocity, target velocity) at t = (1 - time_min)(1 - Beta(alpha, beta))."""
+    def flow_loss_terms(
+        self, actions: Tensor, ctx: G0TinyContext, t: Tensor | None = None, noise: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """(predicted velocity, target velocity) at t = (1 - time_min)(1 - Beta(alpha, beta)) (or the
+        given ``t`` and ``noise``: tests compare with the reference's loss at fixed draws)."""
         from plug_vla.heads.blocks import beta_sample
 
         b = actions.shape[0]
-        z = beta_sample((b,), self.time_alpha, self.time_beta, actions.device)
-        t = (1.0 - self.time_min) * (1.0 - z)
-        noise = torch.randn_like(actions)
+        if t is None:
+            z = beta_sample((b,), self.time_alpha, self.time_beta, actions.device)
+            t = (1.0 - self.time_min) * (1.0 - z)
+        if noise is None:
+            noise = torch.randn_like(actions)
         tt = t.view(b, 1, 1).to(actions.dtype)
         x_t = (1.0 - (1.0 - self.time_min) * tt) * noise + tt * actions
         target = actions - (1.0 - self.time_min) * noise

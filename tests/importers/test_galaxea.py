@@ -163,3 +163,21 @@ def test_import_errors(tmp_path: Path) -> None:
     torch.save(sd, bad / "model.pt")
     with pytest.raises(ConfigError, match=r"missing \['head\.expert\.action_decoder\.proj\.1\.bias'\]"):
         convert(bad, tokenizer=tok, camera_shapes=SHAPES)
+
+
+def test_training_loss_matches_galaxea(imported: Any, ref: dict[str, Any]) -> None:
+    """The flow-matching loss at fixed times and noise: GalaxeaZero.forward runs VLM, proprio and action
+    tokens in one joint pass; ours runs the backbone, then the proprio token, then the actions against
+    their K/V, which must be the same function (x_t = (1 - 0.999 t) noise + t a, target a - 0.999 noise)."""
+    obs, target = imported.embodiment.encode(batch_of(ref))
+    head = imported.head
+    with torch.no_grad():
+        feats = imported.backbone.encode(obs, want_layer_kv=True)
+        ctx = head.g0tiny_context(feats, obs.state)
+        v, u = head.expert.flow_loss_terms(
+            ref["norm_action"], ctx, t=ref["train_t"], noise=ref["train_noise"]
+        )
+    torch.testing.assert_close(((v - u) ** 2).mean(), ref["train_loss"], atol=1e-5, rtol=1e-6)
+    # and the head's own loss runs on the same path (random draws), finite and differentiable
+    loss = head.loss(imported.backbone.encode(obs, want_layer_kv=True), obs, target).loss
+    assert torch.isfinite(loss) and loss.requires_grad
