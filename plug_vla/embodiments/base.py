@@ -174,6 +174,15 @@ class Embodiment:
 
     def _check_declarations(self) -> None:
         """Declaration errors surface when the embodiment is built, not at the first batch."""
+        for c in self.cameras():
+            if len(c.shape) != 3:
+                raise ContractError(f"{self.name}: camera {c.name!r} shape {list(c.shape)} is not (C, H, W)")
+            if c.shape[0] not in (1, 3, 4) and c.shape[2] in (1, 3, 4):
+                raise ContractError(
+                    f"{self.name}: camera {c.name!r} shape {list(c.shape)} looks like (H, W, C), the order "
+                    "LeRobot's info.json and `plug-vla data inspect` show; embodiment shapes are (C, H, W): "
+                    f"write {[c.shape[2], c.shape[0], c.shape[1]]}"
+                )
         state = {k.key for k in self.state_keys()}
         for group, keys in (("state", self.state_keys()), ("action", self.action_keys())):
             for vk in keys:

@@ -164,3 +164,35 @@ def test_undecodable_frames_raise_one_clean_error_in_the_loader(scene) -> None:
     with pytest.raises(MediaError) as err:
         next(iter(loader))
     assert str(err.value).startswith(f"dataset {root}:") and "Traceback" not in str(err.value)
+
+
+def test_camera_shape_written_as_hwc_fails_when_the_embodiment_is_built(scene, tmp_path, capsys) -> None:
+    """A YAML robot whose camera shape is copied from ``data inspect`` ((H, W, C)) is refused when the
+    embodiment is built (data validate, the preflight, train), not at the first batch."""
+    from plug_vla.core.contracts import ContractError
+    from plug_vla.embodiments.custom import CustomConfig, CustomEmbodiment
+
+    def spec(shape: list[int]) -> dict:
+        return {
+            "name": "scene_arm",
+            "fps": scenes.FPS,
+            "cameras": [{"name": "front", "key": CAM, "shape": shape}],
+            "state": [{"key": "observation.state", "dim": 7}],
+            "action": [{"key": "action", "dim": 7}],
+        }
+
+    hwc = [scenes.SIZE, scenes.SIZE, 3]
+    with pytest.raises(ContractError, match=r"looks like \(H, W, C\).*write \[3, 32, 32\]"):
+        CustomEmbodiment(CustomConfig(spec=spec(hwc)))
+    import yaml
+
+    from plug_vla.cli.main import main
+
+    bad, good = tmp_path / "bad.yaml", tmp_path / "good.yaml"
+    bad.write_text(yaml.safe_dump(spec(hwc)))
+    good.write_text(yaml.safe_dump(spec([3, scenes.SIZE, scenes.SIZE])))
+    root = str(scene("clean"))
+    capsys.readouterr()
+    assert main(["data", "validate", root, "--embodiment", "custom", f"spec={bad}"]) == 2
+    assert "looks like (H, W, C)" in capsys.readouterr().err
+    assert main(["data", "validate", root, "--embodiment", "custom", f"spec={good}", "--media", "none"]) == 0
