@@ -75,7 +75,7 @@ if str(REPO) not in sys.path:  # the device runs the bare working tree (no pip i
     sys.path.insert(0, str(REPO))
 
 from plug_vla.backbones.qwen3_vl import Qwen3VLBackbone  # noqa: E402
-from plug_vla.compose.build import check_shapes, head_spec  # noqa: E402
+from plug_vla.compose.components import check_shapes, head_spec  # noqa: E402
 from plug_vla.compose.policy import VLAPolicy  # noqa: E402
 from plug_vla.core.config import bind  # noqa: E402
 from plug_vla.core.contracts import Features, Observation  # noqa: E402

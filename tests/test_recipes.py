@@ -128,7 +128,7 @@ def tiny_overrides(cfg: dict[str, Any]) -> list[str]:
 
 def _bound(kind: str, cfg: dict[str, Any]) -> Any:
     """The component's typed config, or None for a plugin component this process has not installed."""
-    from plug_vla.compose.build import select
+    from plug_vla.compose.components import select
     from plug_vla.core.registry import REGISTRIES
 
     if cfg[kind]["name"] not in REGISTRIES[kind + "s"]:
@@ -137,7 +137,7 @@ def _bound(kind: str, cfg: dict[str, Any]) -> Any:
 
 
 def _embodiment(cfg: dict[str, Any], shapes: dict[str, list[int]] | None = None) -> Any:
-    from plug_vla.compose.build import select
+    from plug_vla.compose.components import select
     from plug_vla.core.registry import EMBODIMENTS
 
     node = dict(cfg["embodiment"])
@@ -250,7 +250,7 @@ def test_validate(name: str, plugin: str | None, request: pytest.FixtureRequest,
         assert r.returncode == 0, r.stderr
         lines = r.stdout.splitlines()
     else:
-        from plug_vla.compose.build import validate_recipe
+        from plug_vla.training.validate import validate_recipe
 
         with _environ(env, cwd=tmp_path):  # relative recipe paths (demo/pick's outputs/...) find nothing
             lines = validate_recipe(resolve(compose_recipe(name)))

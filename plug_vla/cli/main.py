@@ -172,8 +172,8 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from plug_vla.compose.build import validate_recipe
     from plug_vla.compose.recipes import compose_recipe, resolve
+    from plug_vla.training.validate import validate_recipe
 
     cfg = resolve(compose_recipe(args.recipe, args.overrides))
     for line in validate_recipe(cfg):
@@ -434,7 +434,7 @@ def _extra_commands() -> list[Any]:
     out = []
     for mod, attr in (
         ("plug_vla.data.cli", "add_parser"),
-        ("plug_vla.heads.cli", "add_parser"),
+        ("plug_vla.cli.tokenizer", "add_parser"),
         ("plug_vla.serve.cli", "add_parser"),
         ("plug_vla.importers.cli", "add_parser"),
         ("plug_vla.evaluation.predict", "add_parser"),

@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from plug_vla.compose.build import build_components
+from plug_vla.compose.components import build_components
 
 
 def part_counts(backbone: nn.Module, head: nn.Module) -> list[tuple[str, int]]:

@@ -11,7 +11,6 @@ import dataclasses
 import json
 import logging
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -23,7 +22,8 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor
 
 from plug_vla.backbones.base import Backbone
-from plug_vla.core.contracts import ActionChunk, ActionTarget, Observation
+from plug_vla.compose.components import build_components
+from plug_vla.core.contracts import ActionChunk, ActionTarget, Observation, split_cotrain_batch
 from plug_vla.core.io import IntegrityError, atomic_dir, verify_manifest
 from plug_vla.embodiments.base import Embodiment
 from plug_vla.heads.base import Head
@@ -64,20 +64,6 @@ class NonFiniteLossError(FloatingPointError):
     pass
 
 
-def inject_nan_fault(batch: dict[str, Any], step: int, embodiment: Embodiment) -> dict[str, Any]:
-    """Tests only: ``PLUG_VLA_FAULT_NAN_AT=<step>`` puts a NaN into the first sample's state at that
-    optimizer step (1-based, as checkpoints and logs count), to prove the NaN guards end to end."""
-    at = os.environ.get("PLUG_VLA_FAULT_NAN_AT")
-    if not at or int(at) != step:
-        return batch
-    key = next(k.key for k in embodiment.state_keys() if k.key in batch)
-    x = batch[key].clone()
-    x[0] = float("nan")
-    batch[key] = x
-    log.warning("fault injection: NaN in %s of sample 0 at step %d", key, step)
-    return batch
-
-
 class VLAPolicy(L.LightningModule):
     def __init__(
         self,
@@ -115,10 +101,7 @@ class VLAPolicy(L.LightningModule):
         return out.loss, out.metrics
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor | None:
-        from plug_vla.data.datamodule import split_cotrain_batch
-
         vla_batch, vlm_batch = split_cotrain_batch(batch)
-        vla_batch = inject_nan_fault(dict(vla_batch), self.global_step + 1, self.embodiment)
         obs, target = self.encode(vla_batch)
         self._last_episodes = [] if obs.episode_index is None else sorted(set(obs.episode_index.tolist()))
         loss, metrics = self.compute_loss(obs, target)
@@ -266,8 +249,6 @@ class VLAPolicy(L.LightningModule):
     @classmethod
     def from_dir(cls, path: str | Path, map_location: str = "cpu", verify: bool = True) -> VLAPolicy:
         """Load a policy directory; the manifest is verified before any weight is read."""
-        from plug_vla.compose.build import build_components
-
         path = Path(path)
         if not (path / "config.json").exists():
             raise FileNotFoundError(f"{path} is not a policy directory (no config.json)")

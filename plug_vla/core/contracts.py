@@ -10,6 +10,7 @@ are in the annotations (B batch, N tokens, C channels, H horizon, D action dim, 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -197,3 +198,14 @@ class HeadLoss:
 
 def contract_fields(cls: type) -> list[str]:
     return [f.name for f in fields(cls)]
+
+
+def split_cotrain_batch(batch: Mapping[str, Any]) -> tuple[Mapping[str, Any], Mapping[str, Any] | None]:
+    """A training batch -> (action batch, VLM batch or None); plain batches pass through.
+
+    The layout of a co-training batch (``{"vla": ..., "vlm": ...}``, the data module's combined
+    loader) is a contract between the data and the policy, so it is written down here, where both read it.
+    """
+    if "vla" in batch and isinstance(batch["vla"], Mapping):
+        return batch["vla"], batch.get("vlm")
+    return batch, None

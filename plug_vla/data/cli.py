@@ -20,7 +20,7 @@ def _embodiment(args: argparse.Namespace) -> Any:
             raise ConfigError("embodiment config overrides given without --embodiment NAME")
         return None
     from plug_vla.cli.main import _kv
-    from plug_vla.compose.build import select
+    from plug_vla.compose.components import select
     from plug_vla.core.registry import EMBODIMENTS
 
     name, *inline = args.embodiment  # --embodiment NAME k=v ... (docs/data.md) or k=v after the root

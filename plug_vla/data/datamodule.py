@@ -489,13 +489,6 @@ def llava_rows(items: Sequence[Mapping[str, Any]], path: Path) -> list[dict[str,
     return rows
 
 
-def split_cotrain_batch(batch: Mapping[str, Any]) -> tuple[Mapping[str, Any], Mapping[str, Any] | None]:
-    """A training batch -> (action batch, VLM batch or None); plain batches pass through."""
-    if "vla" in batch and isinstance(batch["vla"], Mapping):
-        return batch["vla"], batch.get("vlm")
-    return batch, None
-
-
 def split_episodes(episodes: Sequence[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
     """Whole episodes to train / val (frames of one episode never straddle the split)."""
     eps = sorted(int(e) for e in episodes)

@@ -21,6 +21,8 @@ class AlohaConfig(JointSpaceConfig):
 
 
 class Aloha(JointSpaceEmbodiment):
+    """Bimanual ALOHA as LeRobot records it: 14-D joint positions, 50 fps."""
+
     Config = AlohaConfig
     fps = 50.0
     dof = 14

@@ -66,6 +66,8 @@ def load_spec(spec: str | Mapping[str, Any] | None) -> dict[str, Any]:
 
 
 class CustomEmbodiment(Embodiment):
+    """A robot declared entirely in YAML (cameras, state and action keys): no Python needed."""
+
     Config = CustomConfig
 
     def __init__(self, config: CustomConfig, stats: Mapping[str, Mapping[str, Any]] | None = None) -> None:

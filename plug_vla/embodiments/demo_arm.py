@@ -37,6 +37,8 @@ class DemoArmConfig(EmbodimentConfig):
 
 
 class DemoArm(Embodiment):
+    """The MuJoCo demo arm: front + wrist cameras, 10-D state, absolute EEF xyz target + gripper."""
+
     Config = DemoArmConfig
     fps = 10.0
 

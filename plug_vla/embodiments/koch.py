@@ -17,6 +17,8 @@ class KochConfig(JointSpaceConfig):
 
 
 class Koch(JointSpaceEmbodiment):
+    """Koch v1.1 single arm as LeRobot records it: 6-D motor positions, 30 fps."""
+
     Config = KochConfig
     fps = 30.0
     dof = 6

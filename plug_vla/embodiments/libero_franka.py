@@ -48,6 +48,8 @@ class LiberoFrankaConfig(EmbodimentConfig):
 
 
 class LiberoFranka(Embodiment):
+    """LIBERO's Franka Panda as the LeRobot LIBERO datasets record it (eef pose + gripper)."""
+
     Config = LiberoFrankaConfig
     fps = 10.0
 

@@ -37,6 +37,8 @@ class ManiSkillPandaConfig(EmbodimentConfig):
 
 
 class ManiSkillPanda(Embodiment):
+    """ManiSkill 3's Panda under pd_ee_delta_pose, as plug_vla.sims.maniskill records it."""
+
     Config = ManiSkillPandaConfig
     fps = 20.0
     # zero motion with the gripper open (a closed gripper would be an action too)

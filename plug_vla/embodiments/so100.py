@@ -19,6 +19,8 @@ class SO100Config(JointSpaceConfig):
 
 
 class SO100(JointSpaceEmbodiment):
+    """SO-100 single arm as LeRobot records it: 6-D motor positions, 30 fps."""
+
     Config = SO100Config
     fps = 30.0
     dof = 6

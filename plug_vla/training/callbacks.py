@@ -185,7 +185,7 @@ class StepLog(L.Callback):
     def on_train_batch_start(
         self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int
     ) -> None:
-        from plug_vla.data.datamodule import split_cotrain_batch
+        from plug_vla.core.contracts import split_cotrain_batch
 
         vla, _ = split_cotrain_batch(batch)
         rec: dict[str, Any] = {"lr": [float(g["lr"]) for g in trainer.optimizers[0].param_groups]}

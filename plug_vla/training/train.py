@@ -217,7 +217,8 @@ KNOWN_KEYS = (
 
 def prepare(cfg: dict[str, Any]) -> Prepared:
     """Everything that can fail on user input, with no files written."""
-    from plug_vla.compose.build import build_policy, select
+    from plug_vla.compose.build import build_policy
+    from plug_vla.compose.components import select
     from plug_vla.core.registry import REGISTRIES, did_you_mean
     from plug_vla.data.datamodule import VLADataModule
     from plug_vla.data.validate import check_datasets
@@ -355,6 +356,7 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
 
     from plug_vla.training.callbacks import SimEvalCallback, StepLog
     from plug_vla.training.checkpoint import AtomicCheckpoint, DirCheckpointIO, find_resume
+    from plug_vla.training.faults import fault_callbacks
 
     p = prepare(cfg)
     if p.run.threads:
@@ -406,6 +408,7 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
             callbacks.append(EMAWeightAveraging(decay=t.ema_decay, update_starting_at_step=t.ema_start_step))
         if t.step_log != "off":
             callbacks.append(StepLog(run_dir / "steps.jsonl", batches=t.step_log == "batches"))
+        callbacks += fault_callbacks()  # none unless a test sets PLUG_VLA_FAULT_NAN_AT
         sim_eval = None
         if p.eval.every_n_steps > 0:
             if not cfg.get("sim"):

@@ -15,7 +15,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from plug_vla.backbones.base import Backbone
-from plug_vla.compose.build import head_spec
+from plug_vla.compose.components import head_spec
 from plug_vla.core.config import bind
 from plug_vla.core.contracts import ActionTarget, ContractError, Features
 from plug_vla.core.registry import BACKBONES, HEADS

@@ -15,8 +15,9 @@ import torch
 
 from plug_vla.compose.build import build_policy
 from plug_vla.core.config import ConfigError
+from plug_vla.core.contracts import split_cotrain_batch
 from plug_vla.core.registry import BACKBONES
-from plug_vla.data.datamodule import VLMCotrainConfig, llava_rows, split_cotrain_batch
+from plug_vla.data.datamodule import VLMCotrainConfig, llava_rows
 
 from .conftest import TINY, libero
 from .test_datamodule import H, dm_for

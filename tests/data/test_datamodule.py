@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import torch
 
+from plug_vla.core.contracts import split_cotrain_batch
 from plug_vla.data.datamodule import (
     DataConfig,
     DatasetSpec,
     HomogeneousBatchSampler,
     VLADataModule,
     VLMCotrainConfig,
-    split_cotrain_batch,
     split_episodes,
 )
 from plug_vla.data.stats import model_space_stats

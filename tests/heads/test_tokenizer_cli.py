@@ -17,11 +17,11 @@ import pytest
 import torch
 
 from plug_vla.cli import main
+from plug_vla.cli.tokenizer import chunks_for_recipe, fit_report
 from plug_vla.compose.recipes import compose_recipe, resolve
 from plug_vla.core.config import bind
 from plug_vla.core.contracts import ContractError
 from plug_vla.heads.base import HeadSpec
-from plug_vla.heads.cli import chunks_for_recipe, fit_report
 from plug_vla.heads.fast import FastHead
 from plug_vla.heads.fast_tokenizer import FastTokenizer
 from tests.conftest import run_cli

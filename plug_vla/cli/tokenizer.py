@@ -19,7 +19,7 @@ import numpy as np
 
 def chunks_for_recipe(cfg: dict[str, Any]) -> tuple[Any, Any]:
     """(normalized action chunks (N, H, D), bound head config) of a resolved recipe's training split."""
-    from plug_vla.compose.build import select
+    from plug_vla.compose.components import select
     from plug_vla.core.config import ConfigError, bind
     from plug_vla.core.registry import EMBODIMENTS, HEADS
     from plug_vla.data.datamodule import DataConfig, VLADataModule
