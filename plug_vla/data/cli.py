@@ -66,7 +66,7 @@ def cmd_stats(args: argparse.Namespace) -> int:
 
 
 def add_parser(sub: Any) -> None:
-    p = sub.add_parser("data", help="dataset preflight: inspect | validate | stats <dataset>")
+    p = sub.add_parser("data", help="datasets: inspect | validate | stats | view <dataset>")
     dsub = p.add_subparsers(dest="data_cmd", metavar="ACTION", required=True)
     for name, fn, text in (
         ("inspect", cmd_inspect, "format, fps, sizes, features with shapes and codecs, tasks"),
@@ -103,3 +103,6 @@ def add_parser(sub: Any) -> None:
             )
             s.add_argument("--json", action="store_true")
         s.set_defaults(fn=fn)
+    from plug_vla.data.view import add_view_parser
+
+    add_view_parser(dsub)
