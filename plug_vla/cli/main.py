@@ -261,6 +261,27 @@ def cmd_eval(args: argparse.Namespace) -> int:
             f"sim {name!r} emits embodiment {env.embodiment!r} observations, but the policy was trained for "
             f"{policy.embodiment.selected.name!r}"
         )
+    protocol = getattr(env, "protocol", None)  # LIBERO's client protocol (plug_vla/sims/libero.py)
+    if policy is not None and protocol is not None and protocol.policy_image_size is not None:
+        s = protocol.policy_image_size
+        bad = [c.name for c in policy.embodiment.cameras() if tuple(c.shape[1:]) != (s, s)]
+        if bad:
+            raise ConfigError(
+                f"sim.protocol={protocol.name} hands the policy {s} x {s} frames, but its cameras {bad} "
+                f"declare {[list(c.shape) for c in policy.embodiment.cameras() if c.name in bad]}: set "
+                f"embodiment image_shapes to {s} (a StarVLA import does) or use sim.protocol=plug_vla"
+            )
+    open_loop = bool(getattr(env, "open_loop_chunks", False))
+    if open_loop and chunk_node:
+        raise ConfigError(
+            f"chunking.*: sim.protocol={protocol.name if protocol else '?'} executes each chunk whole "
+            "(one request per chunk); drop the chunking options, or use sim.protocol=plug_vla"
+        )
+    if open_loop and "replan_every" in opts:
+        raise ConfigError(
+            f"replan_every: sim.protocol={protocol.name if protocol else '?'} executes each chunk whole "
+            "(one request per chunk); drop replan_every, or use sim.protocol=plug_vla"
+        )
     tasks = [t.index for t in env.tasks()]
     per_task = bool(getattr(env, "episodes_per_task", False))
     env.close()
@@ -291,9 +312,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     chunking = ChunkExecution.from_options(
         {**(recipe_eval.get("chunking") or {}), **chunk_node}, int(replan) if replan else None
     )
+    if open_loop:  # the sim's client protocol wins over the recipe's eval section: whole chunks
+        chunking = ChunkExecution.from_options({}, None)
     if policy is not None:
         src = (
-            "chunking.*="
+            f"sim.protocol={protocol.name}"
+            if open_loop and protocol is not None
+            else "chunking.*="
             if chunk_node
             else "replan_every="
             if "replan_every" in opts
