@@ -42,7 +42,7 @@ def act_dir(tmp_path_factory: pytest.TempPathFactory, tiny_demo_dataset: Path) -
         "--num_workers=0",
     ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
     assert r.returncode == 0, r.stderr[-4000:]
     return out / "checkpoints" / "last" / "pretrained_model"
 

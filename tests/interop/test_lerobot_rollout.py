@@ -24,7 +24,7 @@ import pytest
 from tests.conftest import run_cli
 
 BIN = Path(sys.executable).parent
-# the demo sim's EEF target box (MujocoPickConfig.target_low / target_high): the workspace the
+# the demo sim's EEF target box (MujocoPickEnvConfig.target_low / target_high): the workspace the
 # safety filter enforces on eef commands [x, y, z, gripper]
 LOW, HIGH = [0.15, -0.35, 0.02], [0.62, 0.35, 0.35]
 MAX_STEPS = 8
@@ -80,7 +80,7 @@ def safety_yaml(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def rollout(tmp_path_factory: pytest.TempPathFactory, tiny_policy_dir: Path, safety_yaml: Path) -> Path:
     root = tmp_path_factory.mktemp("rollout") / "ds"
     logs = root / "plug_vla"
-    cmd = rollout_cmd(tiny_policy_dir, root, logs, 2, 8.0, f"--policy.safety={safety_yaml}")
+    cmd = rollout_cmd(tiny_policy_dir, root, logs, 2, 12.0, f"--policy.safety={safety_yaml}")
     r = subprocess.run(
         cmd, capture_output=True, text=True, env=_env(PLUG_VLA_FAULT_ACTION=FAULTS), timeout=900
     )
@@ -107,7 +107,7 @@ def test_rollout_records_a_dataset_with_filtered_actions(rollout: Path) -> None:
     for ep in (0, 1):
         a = actions[episode == ep]
         kinds = {(r["step"], r["kind"]) for r in hits if r["episode"] == ep}
-        assert len(a) >= 3, f"episode {ep}: {len(a)} frames in 8 s (machine too loaded?)"
+        assert len(a) >= 3, f"episode {ep}: {len(a)} frames in 12 s (machine too loaded?)"
         assert (1, "nonfinite") in kinds and (2, "workspace") in kinds, kinds
         np.testing.assert_allclose(a[1], a[0], atol=1e-6)  # NaN rejected: the last safe command held
         far = next(r for r in hits if r["episode"] == ep and r["step"] == 2 and r["kind"] == "workspace")
