@@ -22,6 +22,7 @@ NormMode = Literal[
     "q01_q99_galaxea",
     "min_max_galaxea",
     "fixed_galaxea",
+    "min_max_starvla",
 ]
 EPS = 1e-8
 NEEDS: dict[str, tuple[str, ...]] = {
@@ -33,6 +34,7 @@ NEEDS: dict[str, tuple[str, ...]] = {
     "q01_q99_galaxea": ("q01", "q99"),
     "min_max_galaxea": ("min", "max"),
     "fixed_galaxea": (),
+    "min_max_starvla": ("min", "max"),
 }
 # GalaxeaVLA's LinearNormalizer (galaxea_fm/utils/normalizer.py at 55d09c8): ranges below this are
 # "ignored": scale 1 and offset -lo (the value minus its constant), not an error
@@ -86,6 +88,10 @@ class Normalizer:
     checkpoints were trained with it): ``x * scale + offset`` with ``scale = 2 / (hi - lo)`` and
     ``offset = -1 - scale * lo`` in float32, and a dim whose range is below 1e-4 gets scale 1 and
     offset ``-lo`` instead of an error; the inverse is ``(x - offset) / scale``.
+
+    ``min_max_starvla`` is StarVLA's ``min_max`` Normalizer (its LIBERO actions) in its own order of
+    float32 operations: ``2 * ((x - min) / (max - min)) - 1``, 0 where min == max (then the inverse
+    ``(x + 1) / 2 * (max - min) + min`` gives min back), nothing clipped.
     """
 
     def __init__(
@@ -100,6 +106,19 @@ class Normalizer:
         self.key, self.mode, self.dim = key, mode, dim
         shift, scale = np.zeros(dim), np.ones(dim)
         self.galaxea = mode in GALAXEA_MODES
+        self.starvla = mode == "min_max_starvla"
+        if self.starvla:
+            if stats is None:
+                raise StatsError(f"no normalization stats for {key!r} ({mode})")
+            st = check_stats(key, stats, mode, dim)
+            lo = torch.as_tensor(st["min"], dtype=torch.float32)
+            hi = torch.as_tensor(st["max"], dtype=torch.float32)
+            self.keep = torch.zeros(lo.shape[-1], dtype=torch.bool)  # skipped dims pass through
+            for d in skip_dims:
+                self.keep[d] = True
+            self.stepwise = lo.ndim == 2
+            self.shift, self.scale = lo, hi - lo  # min and the range, for _params' chunk slicing
+            return
         if self.galaxea:
             self._init_galaxea(mode, stats, dim, skip_dims, fixed_range)
             return
@@ -175,12 +194,19 @@ class Normalizer:
         shift, scale = self._params(x)
         if self.galaxea:  # shift/scale hold GalaxeaVLA's offset/scale
             return x * scale + shift
+        if self.starvla:  # shift/scale hold min and max - min
+            flat = scale == 0
+            n = 2 * ((x - shift) / torch.where(flat, torch.ones_like(scale), scale)) - 1
+            n = torch.where(flat, torch.zeros_like(n), n)
+            return torch.where(self.keep.to(x.device), x, n)
         return (x - shift) / scale
 
     def inverse(self, x: Tensor) -> Tensor:
         shift, scale = self._params(x)
         if self.galaxea:
             return (x - shift) / scale
+        if self.starvla:
+            return torch.where(self.keep.to(x.device), x, (x + 1) / 2 * scale + shift)
         return x * scale + shift
 
 

@@ -200,7 +200,7 @@ def components(
     embodiment = {
         "name": "libero_franka",
         "state_key": None,  # QwenOFT reads no state
-        "action_norm": "min_max",  # StarVLA's LIBERO data config: x..yaw min_max, gripper raw
+        "action_norm": "min_max_starvla",  # StarVLA's LIBERO data config: x..yaw min_max, gripper raw
         "binary_gripper": True,
         "gripper_convention": "open_1_close_0",  # IPEC-COMMUNITY LIBERO data, read so by StarVLA's client
         "horizon": horizon,
@@ -211,12 +211,8 @@ def components(
     act = stats["action"]
     raw = {k: [float(v) for v in act[k]] for k in ("mean", "std", "min", "max", "q01", "q99") if k in act}
     lo_a, hi_a = np.asarray(raw["min"][:6]), np.asarray(raw["max"][:6])
-    flat = np.nonzero(hi_a <= lo_a)[0].tolist()
-    if flat:
-        raise ConfigError(
-            f"{where}: action dims {flat} have min == max (StarVLA maps them to 0 and back to min); "
-            "plug_vla's min_max refuses a zero range: widen that dim's range in a copy of the file"
-        )
+    if (hi_a < lo_a).any():
+        raise ConfigError(f"{where}: action min > max in dims {np.nonzero(hi_a < lo_a)[0].tolist()}")
     return backbone, head, embodiment, {"action": raw}
 
 

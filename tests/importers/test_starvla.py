@@ -119,6 +119,20 @@ def test_fine_tuning_loss_reaches_backbone_and_head(policy, ref) -> None:  # noq
     policy.zero_grad(set_to_none=True)
 
 
+def test_flat_action_dim_normalizes_as_starvla(ref) -> None:  # noqa: ANN001
+    """A dim with min == max: StarVLA's min_max gives 0 and its inverse gives min back (no error)."""
+    from plug_vla.embodiments.transforms import Normalizer
+
+    stats = {"min": ref["degenerate_min"], "max": ref["degenerate_max"]}
+    norm = Normalizer("action[0:6]", "min_max_starvla", stats, 6)
+    raw = torch.from_numpy(ref["raw_chunk"][:, :6].copy())
+    n = norm(raw)
+    np.testing.assert_allclose(n.numpy(), ref["degenerate_normalized"], rtol=0, atol=NORM_TOL)
+    assert bool((n[:, 2] == 0).all())
+    back = norm.inverse(torch.from_numpy(ref["degenerate_normalized"]))
+    np.testing.assert_allclose(back.numpy(), ref["degenerate_roundtrip"], rtol=0, atol=NORM_TOL)
+
+
 def copy_run(tmp: Path) -> Path:
     run = tmp / "run"
     shutil.copytree(STARVLA / "run", run)
