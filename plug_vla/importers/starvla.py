@@ -15,7 +15,7 @@ What each StarVLA convention becomes (docs/SEEDS.md, "StarVLA"):
 - its images (PIL bicubic to ``obs_image_size`` / 224 px, then the processor's smart_resize to 256 px)
   -> ``host_resize`` + ``resize: processor``;
 - LIBERO normalization (actions 0-5 min_max, the gripper raw; no state) and the IPEC gripper
-  convention (1 open, 0 close) -> ``libero_franka`` with ``action_norm: min_max``,
+  convention (1 open, 0 close) -> ``libero_franka`` with ``action_norm: min_max_starvla``,
   ``binary_gripper``, ``state_key: null``, ``gripper_convention: open_1_close_0``.
 """
 
