@@ -242,11 +242,11 @@ def libero_expert_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from functools import partial
 
     from plug_vla.data.record import record_dataset
-    from plug_vla.sims.libero import LiberoConfig, LiberoEnv
+    from plug_vla.sims.libero import LiberoEnv, LiberoEnvConfig
 
     root = _cache_dir(tmp_path_factory, "libero_expert_dataset")
     if not (root / "meta" / "info.json").exists():
-        env = partial(LiberoEnv, LiberoConfig(suite="libero_goal", task_ids=[8], image_size=32))
+        env = partial(LiberoEnv, LiberoEnvConfig(suite="libero_goal", task_ids=[8], image_size=32))
         record_dataset(
             env,
             root=root,

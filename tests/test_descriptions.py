@@ -1,5 +1,6 @@
 """Every registered component says what it is: its class docstring's first line is the one-line
-description ``plug-vla list`` prints, checked over every entry of every registry (plugins' too)."""
+description ``plug-vla list`` prints, checked over every entry of every registry (plugins' too).
+And one naming rule for config classes: ``<Component>Config`` (``OFTHead`` -> ``OFTHeadConfig``)."""
 
 from __future__ import annotations
 
@@ -30,3 +31,11 @@ def test_component_has_a_one_line_description_that_list_shows(kind: str, name: s
     first = own.strip().splitlines()[0]
     line = next(ln for ln in listing.splitlines() if ln.strip().startswith(f"{name} "))
     assert first[:40] in line, f"`plug-vla list` does not show {name!r}'s description:\n{line}"
+
+
+@pytest.mark.parametrize(("kind", "name"), ENTRIES, ids=[f"{k}:{n}" for k, n in ENTRIES])
+def test_config_class_is_named_after_its_component(kind: str, name: str) -> None:
+    cls = REGISTRIES[kind].get(name)
+    assert cls.Config.__name__ == f"{cls.__name__}Config", (
+        f"{kind} {name!r}: {cls.__name__}.Config is {cls.Config.__name__}; name it {cls.__name__}Config"
+    )

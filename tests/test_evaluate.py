@@ -13,7 +13,7 @@ from plug_vla.evaluation.evaluate import (
     run_episode,
     success_table,
 )
-from plug_vla.sims.mujoco.env import MujocoPickConfig, MujocoPickEnv
+from plug_vla.sims.mujoco.env import MujocoPickEnv, MujocoPickEnvConfig
 from plug_vla.sims.mujoco.expert import PickExpert
 
 
@@ -32,7 +32,7 @@ class WrongCube(Actor):
 
 @pytest.fixture(scope="module")
 def env() -> MujocoPickEnv:
-    e = MujocoPickEnv(MujocoPickConfig(image_size=32, render_size=64, max_steps=40))
+    e = MujocoPickEnv(MujocoPickEnvConfig(image_size=32, render_size=64, max_steps=40))
     yield e
     e.close()
 

@@ -8,6 +8,7 @@ keeping the aspect ratio (openpi's ``resize_with_pad``) and normalized to [-1, 1
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
@@ -15,6 +16,7 @@ from torch import Tensor, nn
 
 from plug_vla.backbones.hf_vlm import (
     HFVLMBackbone,
+    VLMConfig,
     check_divisible,
     preset_param_counts_for,
     standin_tokenizer,
@@ -99,9 +101,15 @@ PUBLISHED: dict[str, tuple[int, str]] = {
 }
 
 
+@dataclass
+class PaliGemmaBackboneConfig(VLMConfig):
+    """PaliGemma's options: the fields every transformers VLM backbone shares (``VLMConfig``)."""
+
+
 class PaliGemmaBackbone(HFVLMBackbone):
     """PaliGemma prefix encoder; see the module docstring."""
 
+    Config: ClassVar[type] = PaliGemmaBackboneConfig
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = PRESETS
     PUBLISHED: ClassVar[dict[str, tuple[int, str]]] = PUBLISHED
     family: ClassVar[str] = "PaliGemma"

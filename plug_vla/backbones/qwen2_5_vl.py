@@ -7,9 +7,10 @@ normalization; window attention in the ViT with full attention every eighth bloc
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from plug_vla.backbones.hf_vlm import CLIP_MEAN, CLIP_STD, preset_param_counts_for
+from plug_vla.backbones.hf_vlm import CLIP_MEAN, CLIP_STD, VLMConfig, preset_param_counts_for
 from plug_vla.backbones.qwen_vl_common import QWEN2_VL_CHAT_TEMPLATE, QwenVLBackbone
 
 
@@ -125,9 +126,15 @@ PUBLISHED: dict[str, tuple[int, str]] = {
 }
 
 
+@dataclass
+class Qwen2_5_VLBackboneConfig(VLMConfig):  # noqa: N801 - transformers' spelling of the family
+    """Qwen2.5-VL's options: the fields every transformers VLM backbone shares (``VLMConfig``)."""
+
+
 class Qwen2_5_VLBackbone(QwenVLBackbone):  # noqa: N801 - transformers' spelling of the family
     """Qwen2.5-VL prefix encoder; see the module docstring."""
 
+    Config: ClassVar[type] = Qwen2_5_VLBackboneConfig
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = PRESETS
     PUBLISHED: ClassVar[dict[str, tuple[int, str]]] = PUBLISHED
     family: ClassVar[str] = "Qwen2.5-VL"

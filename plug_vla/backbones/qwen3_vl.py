@@ -182,7 +182,7 @@ STARVLA_ACTION_SUFFIX = " Please predict the next {n} robot actions: <action>{to
 
 
 @dataclass
-class Qwen3VLConfig(VLMConfig):
+class Qwen3VLBackboneConfig(VLMConfig):
     """``VLMConfig`` plus StarVLA's in-prompt action tokens and its host-side image resize.
 
     ``action_tokens`` > 0 turns the mode on (QwenOFT: the action horizon, 8 for LIBERO).
@@ -277,7 +277,7 @@ class Qwen3VLBackbone(QwenVLBackbone):
     """
 
     static_prefix: bool = False
-    Config: ClassVar[type] = Qwen3VLConfig
+    Config: ClassVar[type] = Qwen3VLBackboneConfig
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = PRESETS
     PUBLISHED: ClassVar[dict[str, tuple[int, str]]] = PUBLISHED
@@ -287,7 +287,7 @@ class Qwen3VLBackbone(QwenVLBackbone):
     default_mean: ClassVar[tuple[float, float, float]] = (0.5, 0.5, 0.5)
     default_std: ClassVar[tuple[float, float, float]] = (0.5, 0.5, 0.5)
 
-    def __init__(self, config: Qwen3VLConfig, schema: Any, assets: Any = None) -> None:
+    def __init__(self, config: Qwen3VLBackboneConfig, schema: Any, assets: Any = None) -> None:
         self.padding_side = getattr(config, "padding", "right")
         super().__init__(config, schema, assets)
         self.action_token_id: int | None = None

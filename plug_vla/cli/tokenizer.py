@@ -77,12 +77,12 @@ def fit_report(tok: Any, chunks: Any) -> dict[str, Any]:
 
 def cmd_tokenizer_fit(args: argparse.Namespace) -> int:
     from plug_vla.compose.recipes import compose_recipe, resolve
-    from plug_vla.heads.fast import FastConfig
+    from plug_vla.heads.fast import FastHeadConfig
     from plug_vla.heads.fast_tokenizer import FastTokenizer
 
     cfg = resolve(compose_recipe(args.recipe, args.overrides))
     chunks, head_sel = chunks_for_recipe(cfg)
-    fast = head_sel.config if isinstance(head_sel.config, FastConfig) else FastConfig()
+    fast = head_sel.config if isinstance(head_sel.config, FastHeadConfig) else FastHeadConfig()
     vocab = args.vocab_size or fast.vocab_size
     scale = args.scale or fast.scale
     _, h, d = chunks.shape

@@ -41,7 +41,7 @@ SPEC_FIELDS = ("cameras", "state", "action", "fps", "name", "description")
 
 
 @dataclass
-class CustomConfig(DeclaredConfig):
+class CustomEmbodimentConfig(DeclaredConfig):
     spec: str | dict[str, Any] | None = None
 
 
@@ -68,9 +68,11 @@ def load_spec(spec: str | Mapping[str, Any] | None) -> dict[str, Any]:
 class CustomEmbodiment(Embodiment):
     """A robot declared entirely in YAML (cameras, state and action keys): no Python needed."""
 
-    Config = CustomConfig
+    Config = CustomEmbodimentConfig
 
-    def __init__(self, config: CustomConfig, stats: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+    def __init__(
+        self, config: CustomEmbodimentConfig, stats: Mapping[str, Mapping[str, Any]] | None = None
+    ) -> None:
         spec = load_spec(config.spec)
         cams = spec.get("cameras", config.cameras)
         state = spec.get("state", config.state)

@@ -28,7 +28,7 @@ from plug_vla.heads.base import Head, HeadSpec
 from plug_vla.heads.blocks import MLP, Attention, KVProjection, apply_preset
 from plug_vla.heads.fast_tokenizer import FastTokenizer, fit_tokenizer
 
-__all__ = ["FastConfig", "FastHead", "FastLM", "HFCausalLMHandle", "fit_tokenizer", "PRESETS"]
+__all__ = ["FastHeadConfig", "FastHead", "FastLM", "HFCausalLMHandle", "fit_tokenizer", "PRESETS"]
 
 IGNORE = -100
 
@@ -131,7 +131,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 @dataclass
-class FastConfig:
+class FastHeadConfig:
     preset: str | None = None
     horizon: int = 10
     vocab_size: int = 1024  # BPE ids requested (>= 257: byte-level symbols come first)
@@ -188,7 +188,9 @@ class _DecoderLayer(nn.Module):
 class _FastDecoder(nn.Module):
     """Small causal transformer over FAST ids, conditioned on backbone features + state."""
 
-    def __init__(self, feature_dim: int, state_dim: int, num_ids: int, max_len: int, cfg: FastConfig) -> None:
+    def __init__(
+        self, feature_dim: int, state_dim: int, num_ids: int, max_len: int, cfg: FastHeadConfig
+    ) -> None:
         super().__init__()
         w = cfg.width
         self.mem_norm = nn.LayerNorm(feature_dim)
@@ -235,10 +237,10 @@ class _FastDecoder(nn.Module):
 class FastHead(Head):
     """Autoregressive FAST-token action head (own decoder, or the backbone's LM via ``FastLM``)."""
 
-    Config = FastConfig
+    Config = FastHeadConfig
     needs_fit = True
 
-    def __init__(self, config: FastConfig, spec: HeadSpec, assets: Path | None = None) -> None:
+    def __init__(self, config: FastHeadConfig, spec: HeadSpec, assets: Path | None = None) -> None:
         super().__init__(config, spec, assets)
         h, d = config.horizon, spec.action_dim
         source = assets if FastTokenizer.exists(assets) else config.tokenizer

@@ -108,7 +108,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 @dataclass
-class FlowConfig:
+class FlowHeadConfig:
     preset: str | None = None
     horizon: int = 50
     width: int = 1024
@@ -221,7 +221,7 @@ class SmolVLAContext:
 class _SmolVLALayer(nn.Module):
     """One layer of lerobot SmolVLA's action expert (a Llama decoder layer): "joint" or "cross"."""
 
-    def __init__(self, kind: str, cfg: FlowConfig, kv_heads: int, backbone_kv_dim: int) -> None:
+    def __init__(self, kind: str, cfg: FlowHeadConfig, kv_heads: int, backbone_kv_dim: int) -> None:
         super().__init__()
         w, h, hd = cfg.width, cfg.heads, cfg.head_dim
         self.kind, self.heads, self.kv_heads, self.head_dim = kind, h, kv_heads, hd
@@ -275,7 +275,7 @@ class _SmolVLALayer(nn.Module):
 class _ExpertLayer(nn.Module):
     """One expert layer: "joint" (prefix + suffix keys), "cross" (prefix only) or "self" (suffix only)."""
 
-    def __init__(self, kind: str, cfg: FlowConfig, spec: HeadSpec) -> None:
+    def __init__(self, kind: str, cfg: FlowHeadConfig, spec: HeadSpec) -> None:
         super().__init__()
         w, h, hd = cfg.width, cfg.heads, cfg.head_dim
         self.kind = kind
@@ -320,9 +320,9 @@ class _ExpertLayer(nn.Module):
 class FlowHead(Head):
     """Flow-matching action expert over [state, noisy actions], attending to the backbone prefix."""
 
-    Config = FlowConfig
+    Config = FlowHeadConfig
 
-    def __init__(self, config: FlowConfig, spec: HeadSpec, assets: Path | None = None) -> None:
+    def __init__(self, config: FlowHeadConfig, spec: HeadSpec, assets: Path | None = None) -> None:
         super().__init__(config, spec, assets)
         c = config
         self.wants_layer_kv = c.attend == "layer_kv"  # type: ignore[misc]  # per instance: depends on config
@@ -359,7 +359,7 @@ class FlowHead(Head):
         sm[0, 1:] = False
         self.register_buffer("suffix_mask", sm, persistent=False)
 
-    def _init_smolvla(self, c: FlowConfig, spec: HeadSpec) -> None:
+    def _init_smolvla(self, c: FlowHeadConfig, spec: HeadSpec) -> None:
         if not self.wants_layer_kv:
             raise ContractError(
                 "flow pattern 'smolvla' reads the backbone's layer K/V: set attend='layer_kv'"
@@ -388,7 +388,7 @@ class FlowHead(Head):
             "causal", torch.ones(c.horizon, c.horizon, dtype=torch.bool).tril(), persistent=False
         )
 
-    def _init_g0tiny(self, c: FlowConfig, spec: HeadSpec) -> None:
+    def _init_g0tiny(self, c: FlowHeadConfig, spec: HeadSpec) -> None:
         from plug_vla.heads.flow_g0tiny import G0TinyExpert
 
         if not self.wants_layer_kv:

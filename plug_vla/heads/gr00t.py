@@ -48,7 +48,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 @dataclass
-class Gr00tConfig:
+class Gr00tHeadConfig:
     preset: str | None = None
     horizon: int = 16
     heads: int = 32
@@ -142,9 +142,9 @@ class _DiTBlock(nn.Module):
 class Gr00tHead(Head):
     """DiT flow head with per-embodiment encoders/decoder (GR00T N1.x)."""
 
-    Config = Gr00tConfig
+    Config = Gr00tHeadConfig
 
-    def __init__(self, config: Gr00tConfig, spec: HeadSpec, assets: Path | None = None) -> None:
+    def __init__(self, config: Gr00tHeadConfig, spec: HeadSpec, assets: Path | None = None) -> None:
         super().__init__(config, spec, assets)
         c = config
         if spec.num_embodiments > c.num_embodiments:

@@ -36,7 +36,7 @@ PRESETS: dict[str, dict[str, int]] = {
 
 
 @dataclass
-class StarVLAOFTConfig:
+class StarVLAOFTHeadConfig:
     """``horizon``: the backbone's ``action_tokens``; ``width_mult`` x feature_dim is the MLP width
     (StarVLA: 2, from the VLM's hidden size); ``blocks``: residual blocks (StarVLA: 2)."""
 
@@ -69,11 +69,11 @@ class ResidualBlock(nn.Module):
 class StarVLAOFTHead(Head):
     """StarVLA QwenOFT's per-token MLP-ResNet over in-prompt action tokens (L1 regression)."""
 
-    Config: ClassVar[type] = StarVLAOFTConfig
+    Config: ClassVar[type] = StarVLAOFTHeadConfig
     wants_layer_kv: ClassVar[bool] = False
     needs_fit: ClassVar[bool] = False
 
-    def __init__(self, config: StarVLAOFTConfig, spec: HeadSpec, assets: Path | None = None) -> None:
+    def __init__(self, config: StarVLAOFTHeadConfig, spec: HeadSpec, assets: Path | None = None) -> None:
         super().__init__(config, spec, assets)
         d, w = spec.feature_dim, spec.feature_dim * config.width_mult
         self.norm_in = nn.LayerNorm(d)

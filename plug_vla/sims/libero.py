@@ -75,14 +75,14 @@ class ClientProtocol:
     """What an evaluation client sends a policy and how it executes the answer."""
 
     name: str
-    render_size: int | None  # camera renders (None: LiberoConfig.image_size)
+    render_size: int | None  # camera renders (None: LiberoEnvConfig.image_size)
     policy_image_size: int | None  # both cameras resized to this with PIL bilinear (None: as rendered)
     send_state: bool  # observation.state in the observations the policy gets
     open_loop_chunks: bool  # one request per chunk, every action of it executed
     # env.seed once when a task's env is built (StarVLA's client), not before every reset: the seed
     # changes the renders (not the state) after set_init_state, so episode i sees the RNG after i resets
     seed_once: bool = False
-    hard_reset: bool | None = None  # robosuite's reset mode (None: LiberoConfig.hard_reset)
+    hard_reset: bool | None = None  # robosuite's reset mode (None: LiberoEnvConfig.hard_reset)
 
 
 PROTOCOLS: dict[str, ClientProtocol] = {
@@ -155,7 +155,7 @@ def quat2axisangle(quat: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class LiberoConfig:
+class LiberoEnvConfig:
     """Suite, tasks and rendering. ``cameras: false`` skips all rendering (expert evaluation speed)."""
 
     suite: str = "libero_goal"  # libero_spatial | libero_object | libero_goal | libero_10 | libero_90
@@ -180,7 +180,7 @@ class LiberoConfig:
 class LiberoEnv(SimEnv):
     """A LIBERO suite; one robosuite env per task, built again when the task changes (3-16 s)."""
 
-    Config: ClassVar[type] = LiberoConfig
+    Config: ClassVar[type] = LiberoEnvConfig
     embodiment: ClassVar[str] = "libero_franka"
     # One dataset frame per control step, labelled 10 fps like the LeRobot LIBERO datasets
     # (and libero_franka); the robosuite controller itself runs at 20 Hz.
@@ -189,8 +189,8 @@ class LiberoEnv(SimEnv):
     zero_action_fill: ClassVar[dict[int, float]] = {6: -1.0}
     episodes_per_task: ClassVar[bool] = True  # evaluation runs N official episodes of every task
 
-    def __init__(self, config: LiberoConfig | None = None) -> None:
-        config = config or LiberoConfig()
+    def __init__(self, config: LiberoEnvConfig | None = None) -> None:
+        config = config or LiberoEnvConfig()
         super().__init__(config)
         if config.suite not in SUITE_MAX_STEPS:
             raise ConfigError(f"sim.suite: {config.suite!r} is not one of {sorted(SUITE_MAX_STEPS)}")

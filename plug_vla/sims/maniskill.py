@@ -76,7 +76,7 @@ def rendering_available() -> tuple[bool, str]:
 
 
 @dataclass
-class ManiSkillConfig:
+class ManiSkillEnvConfig:
     tasks: list[str] = field(default_factory=lambda: ["PickCube-v1", "StackCube-v1"])
     sim_backend: str = "cpu"  # "gpu" on machines where SAPIEN sees CUDA
     cameras: bool = True  # false: state-only obs mode (expert evaluation speed)
@@ -88,13 +88,13 @@ class ManiSkillConfig:
 class ManiSkillEnv(SimEnv):
     """ManiSkill 3 tasks with scripted privileged experts (``plug_vla.sims.maniskill_expert``)."""
 
-    Config: ClassVar[type] = ManiSkillConfig
+    Config: ClassVar[type] = ManiSkillEnvConfig
     embodiment: ClassVar[str] = "maniskill_panda"
     fps: ClassVar[float] = 20.0
     zero_action_fill: ClassVar[dict[int, float]] = {6: 1.0}
 
-    def __init__(self, config: ManiSkillConfig | None = None) -> None:
-        config = config or ManiSkillConfig()
+    def __init__(self, config: ManiSkillEnvConfig | None = None) -> None:
+        config = config or ManiSkillEnvConfig()
         super().__init__(config)
         unknown = [t for t in config.tasks if t not in TASKS]
         if unknown or not config.tasks:

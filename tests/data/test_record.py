@@ -15,7 +15,7 @@ from torch.utils.data import DataLoader
 from plug_vla.core.contracts import ActionChunk
 from plug_vla.data.record import RecordReport, record_dataset, rollout_expert
 from plug_vla.embodiments.demo_arm import DemoArm
-from plug_vla.sims.mujoco.env import MujocoPickConfig, MujocoPickEnv
+from plug_vla.sims.mujoco.env import MujocoPickEnv, MujocoPickEnvConfig
 
 REPO = "local/demo_pick"
 HORIZON = 5
@@ -97,7 +97,7 @@ def test_demo_arm_encodes_a_collated_batch_and_decode_inverts(recorded: tuple[Pa
 
 
 def test_failures_are_counted_and_optionally_written(tmp_path: Path) -> None:
-    short = functools.partial(MujocoPickEnv, MujocoPickConfig(image_size=32, max_steps=4))
+    short = functools.partial(MujocoPickEnv, MujocoPickEnvConfig(image_size=32, max_steps=4))
     with pytest.warns(UserWarning, match="wrote 0 of 2"):
         rep = record_dataset(short, tmp_path / "a", REPO, episodes=2, seeds=[1, 2, 3], progress=False)
     assert (rep.episodes_written, rep.episodes_tried, rep.seeds_failed) == (0, 3, [1, 2, 3])
@@ -134,7 +134,7 @@ def test_worker_processes_write_the_same_data(recorded: tuple[Path, RecordReport
 def test_an_unpicklable_factory_falls_back_to_this_process(tmp_path: Path) -> None:
     with pytest.warns(UserWarning, match="does not pickle"):
         rep = record_dataset(
-            lambda: MujocoPickEnv(MujocoPickConfig(image_size=32)),
+            lambda: MujocoPickEnv(MujocoPickEnvConfig(image_size=32)),
             tmp_path / "l",
             REPO,
             episodes=1,

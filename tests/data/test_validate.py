@@ -7,7 +7,7 @@ import pandas as pd
 import pyarrow as pa
 
 from plug_vla.data.validate import Problem, inspect, stats, validate
-from plug_vla.embodiments.custom import CustomConfig, CustomEmbodiment
+from plug_vla.embodiments.custom import CustomEmbodiment, CustomEmbodimentConfig
 
 from . import faults
 from .conftest import TINY, libero
@@ -31,7 +31,7 @@ def test_missing_camera_names_key_and_episodes(libero_root) -> None:
         "state": [{"key": "observation.state", "dim": 8}],
         "action": [{"key": "action", "dim": 7}],
     }
-    probs = validate(libero_root, "t", embodiment=CustomEmbodiment(CustomConfig(spec=spec)))
+    probs = validate(libero_root, "t", embodiment=CustomEmbodiment(CustomEmbodimentConfig(spec=spec)))
     assert kinds(probs) == {("missing_camera", "observation.images.top"): (0, 1)}
     assert "observation.images.top" in str(probs[0]) and "episodes 0, 1" in str(probs[0])
 
@@ -43,7 +43,7 @@ def test_wrong_shapes(libero_root, tmp_path) -> None:
         "state": [{"key": "observation.state", "dim": 9}],
         "action": [{"key": "action", "dim": 7}],
     }
-    got = kinds(validate(libero_root, "t", embodiment=CustomEmbodiment(CustomConfig(spec=spec))))
+    got = kinds(validate(libero_root, "t", embodiment=CustomEmbodiment(CustomEmbodimentConfig(spec=spec))))
     assert got[("shape", "observation.images.image")] == (0, 1)
     assert got[("shape", "observation.state")] == (0, 1)
     # rows of one episode with a different width than info.json declares

@@ -170,7 +170,7 @@ def test_camera_shape_written_as_hwc_fails_when_the_embodiment_is_built(scene, t
     """A YAML robot whose camera shape is copied from ``data inspect`` ((H, W, C)) is refused when the
     embodiment is built (data validate, the preflight, train), not at the first batch."""
     from plug_vla.core.contracts import ContractError
-    from plug_vla.embodiments.custom import CustomConfig, CustomEmbodiment
+    from plug_vla.embodiments.custom import CustomEmbodiment, CustomEmbodimentConfig
 
     def spec(shape: list[int]) -> dict:
         return {
@@ -183,7 +183,7 @@ def test_camera_shape_written_as_hwc_fails_when_the_embodiment_is_built(scene, t
 
     hwc = [scenes.SIZE, scenes.SIZE, 3]
     with pytest.raises(ContractError, match=r"looks like \(H, W, C\).*write \[3, 32, 32\]"):
-        CustomEmbodiment(CustomConfig(spec=spec(hwc)))
+        CustomEmbodiment(CustomEmbodimentConfig(spec=spec(hwc)))
     import yaml
 
     from plug_vla.cli.main import main

@@ -129,7 +129,7 @@ def _commands(emb, root: Path) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
 
 
 def test_both_conventions_close_the_gripper_in_libero(gripper_recordings: dict[str, Path]) -> None:
-    from plug_vla.sims.libero import LiberoConfig, LiberoEnv
+    from plug_vla.sims.libero import LiberoEnv, LiberoEnvConfig
 
     expert = np.stack(_rows(gripper_recordings["open_neg1_close_pos1"])["action"].to_numpy())
     cmds = {}
@@ -139,7 +139,7 @@ def test_both_conventions_close_the_gripper_in_libero(gripper_recordings: dict[s
         np.testing.assert_allclose(cmds[conv][:, :6], expert[:, :6], atol=1e-5)
     close_at = int(np.argmax(expert[:, 6] > 0))
     assert 0 < close_at < len(expert) - 5
-    env = LiberoEnv(LiberoConfig(suite="libero_goal", task_ids=[8], cameras=False))
+    env = LiberoEnv(LiberoEnvConfig(suite="libero_goal", task_ids=[8], cameras=False))
     try:
         seed = next(s for s in range(5) if np.allclose(env.reset(s, 8)["observation.state"], states[0]))
         for conv, c in cmds.items():

@@ -66,9 +66,9 @@ def test_demo_arm_on_mujoco_expert_episodes(tiny_demo_dataset: Path) -> None:
 @pytest.mark.skipif(_maniskill_skip() is not None, reason=str(_maniskill_skip()))
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_maniskill_panda_on_maniskill_expert_episodes(tmp_path: Path) -> None:
-    from plug_vla.sims.maniskill import ManiSkillConfig, ManiSkillEnv
+    from plug_vla.sims.maniskill import ManiSkillEnv, ManiSkillEnvConfig
 
-    cfg = ManiSkillConfig(tasks=["PickCube-v1"], image_size=PX, render_size=PX, max_steps=20)
+    cfg = ManiSkillEnvConfig(tasks=["PickCube-v1"], image_size=PX, render_size=PX, max_steps=20)
     root = _record(functools.partial(ManiSkillEnv, cfg), tmp_path / "ds", "plug_vla/ms_roundtrip")
     cls = EMBODIMENTS.get("maniskill_panda")
     _roundtrip(cls(cls.Config(image_size=PX)), root)
@@ -76,9 +76,9 @@ def test_maniskill_panda_on_maniskill_expert_episodes(tmp_path: Path) -> None:
 
 @pytest.mark.skipif(importlib.util.find_spec("libero") is None, reason="libero not installed (.[sims])")
 def test_libero_franka_on_libero_expert_episodes(tmp_path: Path) -> None:
-    from plug_vla.sims.libero import LiberoConfig, LiberoEnv
+    from plug_vla.sims.libero import LiberoEnv, LiberoEnvConfig
 
-    cfg = LiberoConfig(suite="libero_goal", task_ids=[8], image_size=PX, max_steps=20)
+    cfg = LiberoEnvConfig(suite="libero_goal", task_ids=[8], image_size=PX, max_steps=20)
     root = _record(functools.partial(LiberoEnv, cfg), tmp_path / "ds", "plug_vla/libero_roundtrip")
     cls = EMBODIMENTS.get("libero_franka")
     _roundtrip(cls(cls.Config(image_shapes={"image": [3, PX, PX], "wrist_image": [3, PX, PX]})), root)

@@ -114,7 +114,7 @@ def test_full_size_parameter_count() -> None:
     from plug_vla.backbones.smolvlm import SmolVLMBackbone, SmolVLMBackboneConfig
     from plug_vla.embodiments.r1pro_eef_torso import R1ProEefTorso, R1ProEefTorsoConfig
     from plug_vla.heads.base import HeadSpec
-    from plug_vla.heads.flow import FlowConfig, FlowHead
+    from plug_vla.heads.flow import FlowHead, FlowHeadConfig
 
     ref_count = torch.load(FIX / "reference.pt", weights_only=False)["full_param_count"]
     assert ref_count == 405_279_288
@@ -129,7 +129,7 @@ def test_full_size_parameter_count() -> None:
             backbone_layers=bb.num_layers_exposed(),
             backbone_kv_dim=bb.kv_dim,
         )
-        head = FlowHead(FlowConfig(preset="g0tiny"), spec)
+        head = FlowHead(FlowHeadConfig(preset="g0tiny"), spec)
     n = sum(p.numel() for p in {id(p): p for m in (bb, head) for p in m.parameters()}.values())
     assert n == ref_count
 

@@ -206,7 +206,7 @@ def test_plug_vla_eval_with_server(
 ) -> None:
     """``plug-vla eval <dir> --server`` runs a full MuJoCo episode (to success or the step cap) through the
     server; tests/serve/test_trained_parity.py does the same with the trained demo policy."""
-    from plug_vla.sims.mujoco.env import MujocoPickConfig
+    from plug_vla.sims.mujoco.env import MujocoPickEnvConfig
 
     size = int(local_policy.embodiment.cameras()[0].shape[1])
     before = sum("req" in line and " ok:" in line for line in serve_process.lines)
@@ -227,7 +227,7 @@ def test_plug_vla_eval_with_server(
     (ep,) = (tmp_path / "eval" / "episodes").glob("*.json")
     rec = json.loads(ep.read_text())
     # a full episode, ended by the env: success, a wrong-cube lift, or the step cap
-    assert 0 < rec["steps"] <= MujocoPickConfig().max_steps, rec
+    assert 0 < rec["steps"] <= MujocoPickEnvConfig().max_steps, rec
     chunks = -(-rec["steps"] // local_policy.head.horizon)
     deadline = time.monotonic() + 10  # the server's log lines arrive through a pipe
     while sum("req" in line and " ok:" in line for line in serve_process.lines) - before < chunks:

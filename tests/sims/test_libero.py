@@ -29,18 +29,18 @@ PLATE, STOVE = 8, 1  # libero_goal: "put the bowl on the plate", "put the bowl o
 
 @pytest.fixture(scope="module")
 def cam_env():
-    from plug_vla.sims.libero import LiberoConfig, LiberoEnv
+    from plug_vla.sims.libero import LiberoEnv, LiberoEnvConfig
 
-    env = LiberoEnv(LiberoConfig(suite="libero_goal", task_ids=[PLATE]))
+    env = LiberoEnv(LiberoEnvConfig(suite="libero_goal", task_ids=[PLATE]))
     yield env
     env.close()
 
 
 @pytest.fixture(scope="module")
 def fast_env():
-    from plug_vla.sims.libero import LiberoConfig, LiberoEnv
+    from plug_vla.sims.libero import LiberoEnv, LiberoEnvConfig
 
-    env = LiberoEnv(LiberoConfig(suite="libero_goal", task_ids=[PLATE, STOVE], cameras=False))
+    env = LiberoEnv(LiberoEnvConfig(suite="libero_goal", task_ids=[PLATE, STOVE], cameras=False))
     yield env
     env.close()
 
@@ -48,8 +48,8 @@ def fast_env():
 def test_builds_without_a_prompt_and_stdin_closed(tmp_path: Path) -> None:
     """A fresh PLUG_VLA_HOME (no LIBERO config yet) and no stdin: the config is written, no question asked."""
     code = (
-        "from plug_vla.sims.libero import LiberoEnv, LiberoConfig\n"
-        "e = LiberoEnv(LiberoConfig(suite='libero_spatial', task_ids=[0], cameras=False))\n"
+        "from plug_vla.sims.libero import LiberoEnv, LiberoEnvConfig\n"
+        "e = LiberoEnv(LiberoEnvConfig(suite='libero_spatial', task_ids=[0], cameras=False))\n"
         "o = e.reset(0, 0, 3)\n"
         "print('OK', e.episode, o['observation.state'].shape)\n"
     )

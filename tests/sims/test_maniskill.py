@@ -42,9 +42,9 @@ PICK, STACK = 0, 1
 
 @pytest.fixture(scope="module")
 def env():
-    from plug_vla.sims.maniskill import ManiSkillConfig, ManiSkillEnv
+    from plug_vla.sims.maniskill import ManiSkillEnv, ManiSkillEnvConfig
 
-    e = ManiSkillEnv(ManiSkillConfig(tasks=["PickCube-v1", "StackCube-v1"], image_size=64, render_size=64))
+    e = ManiSkillEnv(ManiSkillEnvConfig(tasks=["PickCube-v1", "StackCube-v1"], image_size=64, render_size=64))
     yield e
     e.close()
 
@@ -111,9 +111,9 @@ def test_zero_action_fails(env) -> None:
 def test_recorded_dataset_validates(tmp_path: Path) -> None:
     from plug_vla.data.record import record_dataset
     from plug_vla.data.validate import validate
-    from plug_vla.sims.maniskill import ManiSkillConfig, ManiSkillEnv
+    from plug_vla.sims.maniskill import ManiSkillEnv, ManiSkillEnvConfig
 
-    factory = functools.partial(ManiSkillEnv, ManiSkillConfig(tasks=["PickCube-v1"], image_size=64))
+    factory = functools.partial(ManiSkillEnv, ManiSkillEnvConfig(tasks=["PickCube-v1"], image_size=64))
     rep = record_dataset(
         factory, tmp_path / "ds", "plug_vla/ms_test", episodes=2, seeds=[0, 1], progress=False
     )

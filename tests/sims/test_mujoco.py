@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from plug_vla.core.registry import EMBODIMENTS, SIMS
-from plug_vla.sims.mujoco.env import MujocoPickConfig, MujocoPickEnv
+from plug_vla.sims.mujoco.env import MujocoPickEnv, MujocoPickEnvConfig
 from plug_vla.sims.mujoco.expert import ExpertStyle, PickExpert
 
-SMALL = MujocoPickConfig(image_size=32, render_size=64)  # success does not depend on image size
+SMALL = MujocoPickEnvConfig(image_size=32, render_size=64)  # success does not depend on image size
 
 
 @pytest.fixture(scope="module")
@@ -168,7 +168,7 @@ def test_picking_the_other_cube_is_failure(env: MujocoPickEnv) -> None:
 
 def test_a_blind_average_grasp_rarely_succeeds() -> None:
     """What a policy ignoring the cameras could do best: grasp at the workspace centre."""
-    env = MujocoPickEnv(MujocoPickConfig(image_size=32, render_size=64, max_steps=50))
+    env = MujocoPickEnv(MujocoPickEnvConfig(image_size=32, render_size=64, max_steps=50))
     centre = np.array([np.mean(SMALL.object_x), np.mean(SMALL.object_y), env.cube_half])
     wins = 0
     for seed in range(20):
@@ -202,12 +202,12 @@ def test_actions_are_checked_and_clipped(env: MujocoPickEnv) -> None:
 
 
 def test_three_cube_variant() -> None:
-    env = MujocoPickEnv(MujocoPickConfig(image_size=32, render_size=64, n_objects=3))
+    env = MujocoPickEnv(MujocoPickEnvConfig(image_size=32, render_size=64, n_objects=3))
     assert [t.instruction for t in env.tasks()][2] == "pick up the green cube"
     assert run(env, 5, task=2)[1].success
     env.close()
     with pytest.raises(ValueError, match="n_objects"):
-        MujocoPickEnv(MujocoPickConfig(n_objects=4))
+        MujocoPickEnv(MujocoPickEnvConfig(n_objects=4))
 
 
 def test_recording_noise_perturbs_the_path_not_the_labels() -> None:
@@ -215,8 +215,8 @@ def test_recording_noise_perturbs_the_path_not_the_labels() -> None:
     clean waypoint; the noisy expert still succeeds, and it lifts as soon as its fingers have closed."""
     from plug_vla.data.record import rollout_expert
 
-    clean_env = MujocoPickEnv(MujocoPickConfig(image_size=32, render_size=64, expert_noise=0.0))
-    noisy_env = MujocoPickEnv(MujocoPickConfig(image_size=32, render_size=64))  # the recorded default
+    clean_env = MujocoPickEnv(MujocoPickEnvConfig(image_size=32, render_size=64, expert_noise=0.0))
+    noisy_env = MujocoPickEnv(MujocoPickEnvConfig(image_size=32, render_size=64))  # the recorded default
     for seed in (5, 6, 7):
         clean, noisy = rollout_expert(clean_env, seed), rollout_expert(noisy_env, seed)
         assert clean.success and noisy.success

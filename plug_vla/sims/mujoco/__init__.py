@@ -1,5 +1,5 @@
 """The MuJoCo demo simulator: a 6-DoF arm picking the cube its instruction names."""
 
-from plug_vla.sims.mujoco.env import MujocoPickConfig, MujocoPickEnv
+from plug_vla.sims.mujoco.env import MujocoPickEnv, MujocoPickEnvConfig
 
-__all__ = ["MujocoPickConfig", "MujocoPickEnv"]
+__all__ = ["MujocoPickEnvConfig", "MujocoPickEnv"]

@@ -37,7 +37,7 @@ IK_SEED = np.array([0.0, 0.3, 1.6, 0.0, 1.24, 0.0])
 
 
 @dataclass
-class MujocoPickConfig:
+class MujocoPickEnvConfig:
     """Scene, camera and episode settings. Workspace bounds are metres in the world frame."""
 
     image_size: int = 96  # both policy cameras, square
@@ -74,12 +74,12 @@ class MujocoPickConfig:
 class MujocoPickEnv(SimEnv):
     """Pick up the cube named by the instruction; see the module docstring for the layout."""
 
-    Config: ClassVar[type] = MujocoPickConfig
+    Config: ClassVar[type] = MujocoPickEnvConfig
     embodiment: ClassVar[str] = "demo_arm"
     fps: ClassVar[float] = 10
 
-    def __init__(self, config: MujocoPickConfig | None = None) -> None:
-        config = config or MujocoPickConfig()
+    def __init__(self, config: MujocoPickEnvConfig | None = None) -> None:
+        config = config or MujocoPickEnvConfig()
         super().__init__(config)
         if not 2 <= config.n_objects <= len(COLORS):
             raise ValueError(f"n_objects must be 2 or 3, got {config.n_objects}")
