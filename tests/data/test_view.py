@@ -53,3 +53,23 @@ def test_data_view_writes_the_episode_frames_over_its_curves(
     red = (frames[:, s:, :, 0] > 180) & (frames[:, s:, :, 1] < 90) & (frames[:, s:, :, 2] < 90)
     cols = [int(np.bincount(np.nonzero(r)[1]).argmax()) for r in red]
     assert all(b > a for a, b in zip(cols, cols[1:], strict=False)), cols
+
+
+def test_lerobot_dataset_viz_runs_from_the_setup(clean_scene: Path, tmp_path: Path) -> None:
+    """lerobot's own viewer (rerun) on a dataset, saving the recording instead of opening a window."""
+    import os
+    import subprocess
+    import sys
+
+    exe = Path(sys.executable).with_name("lerobot-dataset-viz")
+    args = ["--repo-id", "test/scene", "--root", str(clean_scene), "--episode-index", "0"]
+    r = subprocess.run(
+        [str(exe), *args, "--save", "1", "--output-dir", str(tmp_path), "--num-workers", "0"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    (rrd,) = tmp_path.glob("*.rrd")
+    assert rrd.stat().st_size > 10_000
