@@ -20,20 +20,50 @@ need_apt=0
 for p in ffmpeg libosmesa6 mesa-vulkan-drivers; do dpkg -s "$p" >/dev/null 2>&1 || need_apt=1; done
 mesa_ver=$(dpkg-query -W -f='${Version}' libgl1-mesa-dri 2>/dev/null || echo 0)
 case "$mesa_ver" in 22.*|0) need_apt=1 ;; esac
+# The backports suite is added however this machine lays out its apt sources: deb822 files
+# (/etc/apt/sources.list.d/*.sources, Debian 12 images) or classic one-line sources.list entries.
+# Without the newer Mesa the ManiSkill tests cannot run, so set-up fails (PLUG_VLA_SKIP_MESA=1
+# goes on without it; CI's PLUG_VLA_REQUIRE_ALL=1 then fails those tests, naming the renderer).
+add_backports() {  # $1: the release codename (bookworm); $2: the apt directory (/etc/apt)
+  local code=$1 apt=$2 uri="" f
+  if grep -rqs -- "$code-backports" "$apt/sources.list" "$apt/sources.list.d/" 2>/dev/null; then return 0; fi
+  for f in "$apt"/sources.list.d/*.sources; do  # deb822: a stanza whose Suites name the release
+    [ -f "$f" ] || continue
+    uri=$(awk -v c="$code" '/^URIs:/ {u=$2} /^Suites:/ {for (i = 2; i <= NF; i++) if ($i == c) ok=1}
+      /^[[:space:]]*$/ {if (ok && u) {print u; exit} ok=0; u=""} END {if (ok && u) print u}' "$f" | head -1)
+    if [ -n "$uri" ]; then
+      log "adding $code-backports from $uri (deb822, as $f)"
+      printf 'Types: deb\nURIs: %s\nSuites: %s\nComponents: main\nSigned-By: /usr/share/keyrings/debian-archive-keyring.gpg\n' \
+        "$uri" "$code-backports" | $SUDO tee "$apt/sources.list.d/plug-vla-backports.sources" >/dev/null
+      return 0
+    fi
+  done
+  # classic one-line entries: "deb [options] URI bookworm main ..."
+  uri=$(cat "$apt/sources.list" "$apt"/sources.list.d/*.list 2>/dev/null | grep -E '^deb[[:space:]]' \
+    | sed -E 's/^deb[[:space:]]+(\[[^]]*\][[:space:]]+)?//' | awk -v c="$code" '$2 == c {print $1; exit}')
+  if [ -n "$uri" ]; then
+    log "adding $code-backports from $uri (sources.list)"
+    echo "deb $uri $code-backports main" | $SUDO tee "$apt/sources.list.d/plug-vla-backports.list" >/dev/null
+    return 0
+  fi
+  return 1
+}
 if [ "$need_apt" = 1 ] && command -v apt-get >/dev/null; then
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
-  src=/etc/apt/sources.list.d/debian.sources
-  if [ -f "$src" ] && ! grep -q bookworm-backports /etc/apt/sources.list.d/*.sources 2>/dev/null; then
-    uri=$(awk '/^URIs:/ {print $2; exit}' "$src")
-    log "adding bookworm-backports from $uri"
-    printf 'Types: deb\nURIs: %s\nSuites: bookworm-backports\nComponents: main\nSigned-By: /usr/share/keyrings/debian-archive-keyring.gpg\n' \
-      "$uri" | $SUDO tee /etc/apt/sources.list.d/plug-vla-backports.sources >/dev/null
-  fi
+  codename=$(. /etc/os-release 2>/dev/null && echo "${VERSION_CODENAME:-bookworm}")
+  mesa_ok=1
+  add_backports "${codename:-bookworm}" "${PLUG_VLA_APT_DIR:-/etc/apt}" || mesa_ok=0
   log "apt-get install (first time only)"
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $APT_PKGS >/dev/null
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq -t bookworm-backports $BACKPORTS_PKGS >/dev/null || \
-    log "WARNING: Mesa from bookworm-backports not installed; ManiSkill tests will be skipped"
+  if [ "$mesa_ok" = 1 ]; then
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq -t "${codename:-bookworm}-backports" $BACKPORTS_PKGS >/dev/null || mesa_ok=0
+  fi
+  if [ "$mesa_ok" = 0 ]; then
+    msg="Mesa from ${codename:-bookworm}-backports could not be installed (no Debian mirror found in /etc/apt/sources.list or sources.list.d, or apt failed); ManiSkill's renderer needs Mesa >= 25"
+    if [ "${PLUG_VLA_SKIP_MESA:-0}" = 1 ]; then log "WARNING: $msg (PLUG_VLA_SKIP_MESA=1: going on)"
+    else echo "setup: $msg. Add the backports suite by hand, or set PLUG_VLA_SKIP_MESA=1 to go on without ManiSkill" >&2; exit 1; fi
+  fi
 fi
 
 # --- python venv -----------------------------------------------------------------------
@@ -62,4 +92,27 @@ fi
 # repo root, a stale one would hide entry points added since (the installed dist-info is the truth).
 rm -rf ./*.egg-info plugins/*/*.egg-info
 "$VENV/bin/python" -m plug_vla.sims.libero_setup
+
+# --- the openpi-client environment (tests/serve/test_openpi_compat.py) ------------------------------
+# The real openpi client pins numpy < 2, so it lives in a venv of its own, built here (never while
+# the tests run) from any Python 3.11 / 3.12 found: PLUG_VLA_OPENPI_PYTHON, the PATH, pyenv, the
+# interpreter of .venv. tests/serve/conftest.py reads the stamp and fails under PLUG_VLA_REQUIRE_ALL=1
+# when it is missing.
+OPENPI_VENV=$ROOT/.cache/openpi-client-venv
+OPENPI_REQ="openpi-client==0.1.2 typing_extensions"  # keep in step with tests/serve/conftest.py
+if [ "$(tr '\n' ' ' < "$OPENPI_VENV/.plug_vla_ready" 2>/dev/null | sed 's/ *$//')" != "$OPENPI_REQ" ]; then
+  OPY=""
+  for cand in "${PLUG_VLA_OPENPI_PYTHON:-}" python3.12 python3.11 "$PY" \
+      $(ls -d "$(pyenv root 2>/dev/null || echo /nonexistent)"/versions/3.1[12]*/bin/python 2>/dev/null) python3; do
+    [ -n "$cand" ] || continue
+    c=$(command -v "$cand" 2>/dev/null || true)
+    if [ -n "$c" ] && "$c" -c 'import sys, venv; assert sys.version_info[:2] in ((3, 11), (3, 12))' 2>/dev/null; then OPY=$c; break; fi
+  done
+  [ -n "$OPY" ] || { echo "setup: no Python 3.11/3.12 for the openpi-client venv; set PLUG_VLA_OPENPI_PYTHON" >&2; exit 1; }
+  log "openpi-client venv in $OPENPI_VENV with $OPY"
+  mkdir -p "$(dirname "$OPENPI_VENV")"
+  "$OPY" -m venv --clear "$OPENPI_VENV"
+  "$OPENPI_VENV/bin/python" -m pip install -q $OPENPI_REQ
+  printf '%s\n' $OPENPI_REQ > "$OPENPI_VENV/.plug_vla_ready"
+fi
 log "ready: $VENV"

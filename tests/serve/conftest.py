@@ -19,9 +19,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 OPENPI_VENV = REPO / ".cache" / "openpi-client-venv"  # .cache/ is git-ignored; reused across runs
-# openpi-client 0.1.2 imports typing_extensions without declaring it: install it alongside
+# openpi-client 0.1.2 imports typing_extensions without declaring it: installed alongside. scripts/setup.sh
+# builds this venv (OPENPI_REQ there, in step with this); nothing is fetched while the tests run
 OPENPI_CLIENT = ("openpi-client==0.1.2", "typing_extensions")
-OPENPI_BASE_PYTHONS = ("/root/.pyenv/versions/3.11.7/bin/python", "/root/.pyenv/versions/3.12.1/bin/python")
 
 TINY_RECIPE: dict[str, Any] = {
     "backbone": {"name": "timm", "preset": "tiny"},
@@ -166,23 +166,17 @@ def serve_process(served_policy_dir: Path) -> Iterator[ServeProcess]:
 
 @pytest.fixture(scope="session")
 def openpi_python() -> Path:
-    """Python of a venv holding openpi-client from PyPI (it pins numpy < 2, hence a venv of its own)."""
+    """Python of the venv holding openpi-client from PyPI (it pins numpy < 2, hence a venv of its own),
+    built by scripts/setup.sh. Missing: a skip naming it, a failure under PLUG_VLA_REQUIRE_ALL=1."""
+    from tests.conftest import missing
+
     py = OPENPI_VENV / "bin" / "python"
     ready = OPENPI_VENV / ".plug_vla_ready"
     if py.exists() and ready.exists() and ready.read_text().split() == list(OPENPI_CLIENT):
         return py
-    base = next((p for p in OPENPI_BASE_PYTHONS if Path(p).exists()), None)
-    if base is None:
-        pytest.skip("no Python 3.11/3.12 interpreter to create the openpi-client venv")
-    OPENPI_VENV.parent.mkdir(parents=True, exist_ok=True)
-    subprocess.run([base, "-m", "venv", "--clear", str(OPENPI_VENV)], check=True, timeout=300)
-    r = subprocess.run(
-        [str(py), "-m", "pip", "install", "-q", *OPENPI_CLIENT], capture_output=True, text=True, timeout=900
+    pytest.skip(
+        missing(f"the openpi-client venv ({' '.join(OPENPI_CLIENT)}) in {OPENPI_VENV}: run scripts/setup.sh")
     )
-    if r.returncode != 0:
-        pytest.fail(f"pip install {' '.join(OPENPI_CLIENT)} failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
-    ready.write_text("\n".join(OPENPI_CLIENT) + "\n")
-    return py
 
 
 def run_openpi(py: Path, script: str, *args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
