@@ -222,7 +222,10 @@ class PolicyActor(Actor):
         return emb.normalize_actions(per_key, states)
 
     def act(self, env: SimEnv, obs: dict[str, Any]) -> np.ndarray:
-        return np.asarray(self.executor(obs)[0].numpy(), dtype=np.float32)
+        action = np.asarray(self.executor(obs)[0].numpy(), dtype=np.float32)
+        # the data's convention -> the simulator's command (libero_franka: StarVLA's 1/0 gripper binarized)
+        to_command = getattr(getattr(self.policy, "embodiment", None), "to_command", None)
+        return action if to_command is None else np.asarray(to_command(action), dtype=np.float32)
 
 
 def other_instruction(env: SimEnv) -> str:
@@ -365,6 +368,8 @@ def _run_jobs(
     progress: Callable[[EpisodeRecord], None] | None = None,
 ) -> list[EpisodeRecord]:
     env = make_sim(sim_node)
+    if getattr(env, "open_loop_chunks", False):  # the sim's client protocol runs every chunk whole
+        chunking = None
     out = []
     try:
         for j in jobs:
