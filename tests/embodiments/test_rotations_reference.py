@@ -60,10 +60,10 @@ def test_from_matrix_matches_scipy(repr: str) -> None:
 
 
 def sixd_conventions() -> list[str]:
-    """The 6D layouts transforms declares (a ``Literal``/tuple named like ``*6D*``/``*6d*``
-    conventions), else the one Zhou et al. layout (first two columns)."""
+    """The 6D layouts transforms declares (a ``Literal``/tuple named like ``*6D*Layout`` or
+    ``*6d*conventions``: today ``Rot6DLayout`` = columns, rows), else Zhou et al.'s columns."""
     for name, value in vars(T).items():
-        if "6d" in name.lower() and "conv" in name.lower():
+        if "6d" in name.lower() and ("conv" in name.lower() or "layout" in name.lower()):
             args = getattr(value, "__args__", None) or (value if isinstance(value, tuple | list) else None)
             if args:
                 return [str(a) for a in args]
