@@ -515,8 +515,17 @@ class HFVLMBackbone(Backbone):
         return len(self.language_model.layers)
 
     @property
+    def image_processor_config(self) -> dict[str, Any]:
+        """The image processor's settings: preprocessor_config.json, or the ``image_processor`` entry
+        of processor_config.json (how transformers 5 saves a processor)."""
+        pre = self.processor_files.get("preprocessor_config.json") or {}
+        if not pre:
+            pre = (self.processor_files.get("processor_config.json") or {}).get("image_processor") or {}
+        return pre
+
+    @property
     def mean_std(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        pre = self.processor_files.get("preprocessor_config.json", {})
+        pre = self.image_processor_config
         return tuple(pre.get("image_mean", self.default_mean)), tuple(pre.get("image_std", self.default_std))
 
     @property

@@ -349,9 +349,7 @@ class Qwen3VLBackbone(QwenVLBackbone):
         the size the token count was laid out for."""
         from transformers.models.qwen2_vl.image_processing_qwen2_vl import smart_resize
 
-        pre = self.processor_files.get("preprocessor_config.json") or {}
-        if not pre:  # transformers 5 saves the processors' settings in one processor_config.json
-            pre = (self.processor_files.get("processor_config.json") or {}).get("image_processor") or {}
+        pre = self.image_processor_config
         sz = pre.get("size") or {}
         lo = int(pre.get("min_pixels") or sz.get("shortest_edge") or 65536)
         hi = int(pre.get("max_pixels") or sz.get("longest_edge") or 16777216)

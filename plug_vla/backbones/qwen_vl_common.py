@@ -116,7 +116,7 @@ class QwenVLBackbone(HFVLMBackbone):
         self.patch_size = int(vc.patch_size)
         self.merge_size = int(vc.spatial_merge_size)
         self.temporal_patch_size = int(vc.temporal_patch_size)
-        pre = self.processor_files.get("preprocessor_config.json", {})
+        pre = self.image_processor_config
         for key, want in (("patch_size", self.patch_size), ("merge_size", self.merge_size)):
             if key in pre and int(pre[key]) != want:
                 raise ConfigError(
