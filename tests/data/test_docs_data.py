@@ -24,7 +24,7 @@ def doc_commands() -> list[str]:
 
 def test_docs_data_lists_its_commands() -> None:
     cmds = doc_commands()
-    assert [c.split()[2] for c in cmds] == ["inspect", "validate", "stats"], cmds
+    assert [c.split()[2] for c in cmds] == ["inspect", "validate", "stats", "view"], cmds
 
 
 @pytest.fixture(scope="module")
@@ -35,14 +35,27 @@ def my_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_synthetic_dataset(emb, tmp_path_factory.mktemp("docs") / "my_dataset", episodes=2, frames=10)
 
 
-@pytest.mark.parametrize("n", range(3))
+@pytest.mark.parametrize("n", range(4))
 def test_docs_data_command_runs_as_written(
-    n: int, my_dataset: Path, capsys: pytest.CaptureFixture[str]
+    n: int,
+    my_dataset: Path,
+    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     from plug_vla.cli.main import main
 
     cmd = doc_commands()[n]
-    argv = shlex.split(cmd.replace("/data/my_dataset", str(my_dataset)))[1:]
+    argv = shlex.split(cmd.replace("/data/my_dataset", str(my_dataset)), comments=True)[1:]
+    monkeypatch.chdir(tmp_path)  # data view writes under ./outputs
     assert main(argv) == 0, (cmd, capsys.readouterr())
     out = capsys.readouterr().out
-    assert {"inspect": "v3.0", "validate": "no problems", "stats": '"action:action:0:6"'}[argv[1]] in out, out
+    want = {
+        "inspect": "v3.0",
+        "validate": "no problems",
+        "stats": '"action:action:0:6"',
+        "view": "episode_0.png",
+    }
+    assert want[argv[1]] in out, out
+    if argv[1] == "view":
+        assert (tmp_path / "outputs" / "data_view" / "my_dataset" / "episode_0.mp4").stat().st_size > 1000
