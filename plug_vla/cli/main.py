@@ -322,8 +322,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
             if chunk_node
             else "replan_every="
             if "replan_every" in opts
-            else "the recipe's eval section"
-            if recipe_eval.get("chunking") or recipe_eval.get("replan_every")
+            else "the recipe's eval.chunking"
+            if recipe_eval.get("chunking")
+            else "the recipe's eval.replan_every"
+            if recipe_eval.get("replan_every")
             else "the default"
         )
         print(f"{chunking.describe(policy.head.horizon)} ({src})")
