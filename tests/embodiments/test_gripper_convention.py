@@ -157,3 +157,15 @@ def test_both_conventions_close_the_gripper_in_libero(gripper_recordings: dict[s
             assert success, f"{conv}: replaying the decoded targets did not finish the task as the expert did"
     finally:
         env.close()
+
+
+def test_to_command_binarizes_as_starvlas_client() -> None:
+    """Both branches and the threshold: StarVLA's ``1 - 2 * (g > 0.5)``, worked out by hand."""
+    g = np.array([0.0, 0.2, 0.5, 0.51, 0.9, 1.0], dtype=np.float32)
+    a = np.zeros((len(g), 7), dtype=np.float32)
+    a[:, 0], a[:, 6] = 0.3, g
+    out = _embodiment("open_1_close_0").to_command(a)
+    np.testing.assert_array_equal(out[:, 6], [1, 1, 1, -1, -1, -1])  # 0 = close -> +1, 1 = open -> -1
+    np.testing.assert_array_equal(out[:, :6], a[:, :6])
+    same = _embodiment("open_neg1_close_pos1").to_command(a)
+    np.testing.assert_array_equal(same, a)  # openpi's client: unchanged
