@@ -115,8 +115,10 @@ def tiny_overrides(cfg: dict[str, Any]) -> list[str]:
         )
     elif head in heads:
         out += heads[head]
-        if head == "flow" and _bound("head", cfg).pattern == "smolvla":
+        if head == "flow" and _bound("head", cfg).pattern in ("smolvla", "g0tiny"):
             out.append("head.kv_heads=2")  # the tiny SmolVLM LM's K/V heads
+        if bb == "smolvlm" and cfg["backbone"].get("layers"):
+            out.append("backbone.layers=2")  # G0Tiny keeps 16 of SmolVLM2's layers; the tiny LM has 2
     else:
         pytest.fail(f"no tiny overrides for head {head!r}: add them to tests/test_recipes.py")
     if emb != "demo_arm":  # the MuJoCo demo data keeps its 96 px cameras

@@ -147,7 +147,7 @@ def model_space_stats(
     rng = np.random.default_rng(seed)
     groups = [("state", k) for k in embodiment.state_keys()]
     groups += [("action", k) for k in embodiment.action_keys()]
-    groups = [(g, k) for g, k in groups if k.norm not in ("identity", "fixed")]
+    groups = [(g, k) for g, k in groups if k.norm not in ("identity", "fixed", "fixed_galaxea")]
     accs = {k.stats_tag(g): _Acc(max_quantile_samples, rng) for g, k in groups}
     nonfinite: dict[str, set[int]] = {}
     derived = embodiment.derived_keys()
@@ -209,6 +209,8 @@ def _accumulate(
 
 
 def _check_variance(emb: Embodiment, group: str, vk: VectorKey, res: Mapping[str, np.ndarray]) -> None:
+    if vk.norm.endswith("_galaxea"):  # GalaxeaVLA's normalizer maps a constant dim to x - lo, as G0Tiny
+        return
     lo_hi = {"mean_std": ("mean", "std"), "min_max": ("min", "max"), "q01_q99": ("q01", "q99")}[vk.norm]
     spread = res["std"] if vk.norm == "mean_std" else res[lo_hi[1]] - res[lo_hi[0]]
     flat = np.asarray(spread).reshape(-1, vk.model_dim)

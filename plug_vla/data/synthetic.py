@@ -58,7 +58,7 @@ def _fill(vk: VectorKey, x: np.ndarray, rng: np.random.Generator) -> None:
     sl = slice(vk.start, vk.start + vk.dim)
     walk = rng.normal(size=(1, vk.dim)) + np.cumsum(rng.normal(scale=0.05, size=(t, vk.dim)), 0)
     x[:, sl] = walk
-    if vk.norm == "fixed" and vk.fixed_range is not None:
+    if vk.norm in ("fixed", "fixed_galaxea") and vk.fixed_range is not None:
         lo, hi = vk.fixed_range
         x[:, sl] = lo + (hi - lo) * (0.5 + 0.45 * np.sin(np.linspace(0, 3, t)[:, None] + rng.uniform(0, 6)))
     if vk.norm == "identity" and vk.dim == 1 or vk.skip_norm_dims:

@@ -4,19 +4,35 @@
 # Numbers: seeds/001_bae3a4a6edd673cb.txt ("Fine-tune G0Tiny with LeRobot"), table "G0Tiny
 # Architecture From Public Configs" (GalaxeaVLA configs/model/vla/g0tiny.yaml) and "Running
 # Fine-tuning". Weights: backbone/smolvlm2_500m.yaml. Data: your own R1 Pro LeRobot dataset(s).
-# G0Tiny's released checkpoint (OpenGalaxea/G0-VLA, G0Tiny_260120) is in GalaxeaVLA's format, which
-# plug_vla cannot load: this recipe fine-tunes from the SmolVLM2 backbone with a fresh expert.
+# The network is G0Tiny's exactly (GalaxeaVLA 55d09c8: the smolvlm backbone's prefix g0tiny and the flow
+# head's pattern g0tiny), so G0Tiny's released checkpoint (G0Tiny_260120) imports into it:
+#   plug-vla import galaxea playground/Pretrained_models/G0Tiny_260120 runs/g0tiny_imported \
+#       --tokenizer playground/Pretrained_models/SmolVLM2-500M-Video-Instruct
+# (docs/SEEDS.md, "GalaxeaVLA G0Tiny"). As written, this recipe starts from the SmolVLM2 weights with a
+# fresh expert; starting a fine-tune from the imported directory needs the trainer's init-from-policy
+# support (not in this recipe yet: see docs/SEEDS.md).
 defaults:
   - /backbone: smolvlm2_500m
   - /head: flow
-  - /embodiment: r1pro_eef_torso
+  - /embodiment: r1pro_eef_torso_g0tiny
   - /trainer: h100
   - _self_
 
 horizon: 32  # "Action horizon: action_size: 32, so the policy predicts a 32-step chunk"
 
+backbone:
+  # G0Tiny's VLM: SmolVLM2's first 16 text layers (g0tiny.yaml joint.num_hidden_layers: 16), its
+  # prompt and soft-capped bidirectional attention, no LM head (tied to the embeddings: no parameters)
+  prefix: g0tiny
+  layers: 16
+  config:
+    tie_word_embeddings: true
+    text_config:
+      tie_word_embeddings: true
+
 head:
-  preset: g0tiny  # "Action expert: 720 hidden size, 16 layers, flow-matching action generation"
+  preset: g0tiny  # "Action expert: 720 hidden size, 16 layers, flow-matching action generation";
+  # the preset is G0Tiny's expert (pattern g0tiny: joint soft-capped attention with all 16 VLM layers)
   width: 720
   depth: 16
   num_steps: 10  # "Inference: num_inference_steps: 10 for flow sampling"
@@ -24,7 +40,8 @@ head:
 embodiment:
   # "the R1 Pro config uses 1 observation step and 3 cameras" (head_rgb, left_wrist_rgb,
   # right_wrist_rgb, resized to the 512 px input by the backbone); one observation step is
-  # plug_vla's only mode. Poses relative + 6D, min/max stats, grippers fixed 0/100: r1pro_eef_torso.
+  # plug_vla's only mode. Poses relative + 6D (rows), q01/q99 stats, action grippers fixed 0/100:
+  # r1pro_eef_torso with convention g0tiny (embodiment/r1pro_eef_torso_g0tiny.yaml).
   horizon: 32
 
 data:
