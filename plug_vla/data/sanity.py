@@ -33,7 +33,7 @@ class SanityConfig:
     frozen_diff: float = 0.5  # mean |pixel difference| (0..255, gray) under which frames count as equal
     lag_s: float = 0.2  # frames lagging the commands by this much or more are flagged
     max_lag_s: float = 1.0  # the lags searched
-    lag_min_corr: float = 0.5  # the correlation a lag estimate needs to be trusted
+    lag_min_corr: float = 0.6  # the correlation a lag estimate needs to be trusted (see check_lag)
     stuck_fraction: float = 0.05  # a gripper moving less than this share of its range is stuck
     fit_r2: float = 0.8  # how well an action must follow the state to call it absolute or relative
     gray_width: int = 64  # frames are decoded at most this wide for the content checks
@@ -111,26 +111,42 @@ def episode_frames(
 def probe_videos(
     root: Path, info: Mapping[str, Any], episodes: Sequence[Mapping[str, Any]], key: str
 ) -> dict[int, str]:
-    """The quick check training's preflight runs: the first and last frame of every episode through
-    lerobot's own decoder (what the data loader calls); episode -> error text for failures."""
+    """The quick check training's preflight runs, through lerobot's own decoder (what the data loader
+    calls): each video file's first and last frame; only a file that fails is probed episode by
+    episode (first and last frame of each) to name the damaged ones. Episode -> error text."""
     from lerobot.datasets.video_utils import decode_video_frames
 
     tmpl = info.get("video_path")
     fps = float(info["fps"])
-    bad: dict[int, str] = {}
+    by_file: dict[Path, list[Mapping[str, Any]]] = {}
     for r in episodes:
         ci, fi = r.get(f"videos/{key}/chunk_index"), r.get(f"videos/{key}/file_index")
         if tmpl is None or ci is None or fi is None:
             continue
         path = root / tmpl.format(video_key=key, chunk_index=int(ci), file_index=int(fi))
-        if not path.is_file():
-            continue
+        if path.is_file():
+            by_file.setdefault(path, []).append(r)
+
+    def span(r: Mapping[str, Any]) -> list[float]:
         t0 = float(r.get(f"videos/{key}/from_timestamp") or 0.0)
-        ts = [t0, t0 + (int(r["length"]) - 1) / fps]
+        return [t0, t0 + (int(r["length"]) - 1) / fps]
+
+    def fails(path: Path, ts: list[float]) -> str | None:
         try:
             decode_video_frames(path, ts, 0.5 / fps, None, return_uint8=True)
         except Exception as e:  # noqa: BLE001 - the decoder's failure is the finding
-            bad[int(r["episode_index"])] = f"{path.relative_to(root)}: {type(e).__name__}: {e}"
+            return f"{path.relative_to(root)}: {type(e).__name__}: {e}"
+        return None
+
+    bad: dict[int, str] = {}
+    for path, rows in by_file.items():
+        rows = sorted(rows, key=lambda r: float(r.get(f"videos/{key}/from_timestamp") or 0.0))
+        if fails(path, [span(rows[0])[0], span(rows[-1])[1]]) is None:
+            continue
+        for r in rows:
+            why = fails(path, span(r))
+            if why:
+                bad[int(r["episode_index"])] = why
     return bad
 
 
@@ -519,6 +535,8 @@ def estimate_lag(motions: Sequence[tuple[np.ndarray, np.ndarray]], max_lag: int)
         xs, ys = [], []
         for m, c in motions:
             n = min(len(m), len(c))
+            if abs(lag) >= n - 2:
+                continue  # an episode shorter than the lag says nothing about it
             m, c = m[:n], c[:n]
             if lag >= 0:
                 x, y = m[lag:], c[: n - lag]
@@ -548,7 +566,10 @@ def check_lag(
     grippers: set[tuple[str, int]],
 ) -> list[Any]:
     """``camera_lag``: the image moves a while after the commands ask for motion (frame t's change,
-    I_t+1 - I_t, should follow command t)."""
+    I_t+1 - I_t, should follow command t). A correlation of at least ``lag_min_corr`` (0.6) is
+    asked for: the MuJoCo expert's wrist camera, rendered in sync, peaks at 0.5 s with r = 0.52
+    (its picture changes most when the gripper closes, after the arm has stopped); the test scene's
+    0.3 s lag peaks at r = 0.65."""
     out = []
     max_lag = max(1, round(cfg.max_lag_s * fps))
     for key, eps in video.items():
