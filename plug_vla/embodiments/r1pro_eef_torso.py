@@ -61,8 +61,6 @@ class R1ProEefTorsoConfig(EmbodimentConfig):
 class R1ProEefTorso(Embodiment):
     """Galaxea R1 Pro under end-effector + torso control: three cameras, two arms, torso."""
 
-    """Galaxea R1 Pro under end-effector + torso control: three cameras, two arms, torso."""
-
     Config = R1ProEefTorsoConfig
 
     def cameras(self) -> Sequence[CameraKey]:
