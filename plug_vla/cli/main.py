@@ -460,7 +460,7 @@ def _extra_commands() -> list[Any]:
     """Subcommands living beside their feature (data tools, tokenizer, server, importers)."""
     out = []
     for mod, attr in (
-        ("plug_vla.data.cli", "add_parser"),
+        ("plug_vla.cli.data", "add_parser"),
         ("plug_vla.cli.tokenizer", "add_parser"),
         ("plug_vla.serve.cli", "add_parser"),
         ("plug_vla.importers.cli", "add_parser"),

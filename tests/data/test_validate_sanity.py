@@ -41,7 +41,7 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], Path]:
 
 def cli_validate(*argv: str, capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
     """``plug-vla data validate ARGV`` in this process (the same parser and command function)."""
-    from plug_vla.data.cli import add_parser
+    from plug_vla.cli.data import add_parser
 
     parser = argparse.ArgumentParser()
     add_parser(parser.add_subparsers())
