@@ -269,11 +269,26 @@ class VLAPolicy(L.LightningModule):
         optim = OptimConfig(**{k: tuple(v) if k == "betas" else v for k, v in cfg.get("optim", {}).items()})
         meta = PolicyMeta(cfg["backbone"], cfg["head"], cfg["embodiment"], cfg.get("recipe", {}))
         policy = cls(backbone, head, embodiment, optim, meta)
-        state = load_file(str(path / WEIGHTS), device=map_location)
-        missing, unexpected = policy.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise IntegrityError(
-                f"{path}: weights do not match the model: missing {missing[:5]}, unexpected {unexpected[:5]}"
-            )
+        policy.load_weights(path, map_location)
         policy.eval()
         return policy
+
+    def load_weights(self, path: str | Path, map_location: str = "cpu") -> None:
+        """Load a policy directory's weights strictly (every key, every shape): ``from_dir`` and a
+        fine-tune's ``init.policy`` share it. The caller verified the manifest."""
+        path = Path(path)
+        state = load_file(str(path / WEIGHTS), device=map_location)
+        own = self.state_dict()
+        shapes = [
+            f"{k} {tuple(v.shape)} (model {tuple(own[k].shape)})"
+            for k, v in state.items()
+            if k in own and own[k].shape != v.shape
+        ]
+        missing = [k for k in own if k not in state]
+        unexpected = [k for k in state if k not in own]
+        if missing or unexpected or shapes:
+            raise IntegrityError(
+                f"{path}: weights do not match the model: missing {missing[:5]}, unexpected "
+                f"{unexpected[:5]}, other shapes {shapes[:5]}"
+            )
+        self.load_state_dict(state, strict=True)

@@ -20,6 +20,7 @@ from typing import Any, Literal
 from plug_vla.core.config import ConfigError, bind
 from plug_vla.data.datamodule import DataConfig
 from plug_vla.heads.chunking import ChunkExecution
+from plug_vla.training.init import InitConfig, InitSource, read_init
 from plug_vla.training.strategies import check_wrapped, make_strategy
 
 log = logging.getLogger(__name__)
@@ -92,6 +93,7 @@ class Prepared:
     datamodule: Any
     policy: Any
     strategy: Any = "auto"
+    init: InitSource | None = None  # the policy directory the run starts from (``init.policy``)
 
 
 SECTIONS: dict[str, type] = {
@@ -99,6 +101,7 @@ SECTIONS: dict[str, type] = {
     "trainer": TrainerConfig,
     "eval": EvalConfig,
     "run": RunConfig,
+    "init": InitConfig,
 }
 WEIGHT_KEYS = ("pretrained", "tokenizer")  # component keys that name a local model folder
 
@@ -212,6 +215,7 @@ KNOWN_KEYS = (
     "notes",
     "source",
     "tokenizer",
+    "init",
 )
 
 
@@ -240,6 +244,8 @@ def prepare(cfg: dict[str, Any]) -> Prepared:
         kind: select(kind, REGISTRIES[kind + "s"], cfg.get(kind))
         for kind in ("embodiment", "backbone", "head")
     }
+    init = _section(cfg, "init", InitConfig)
+    source = read_init(init, sel)  # manifest and component names, before any dataset is opened
     strategy = make_strategy(trainer.strategy)
     kind = trainer.strategy.get("name") if isinstance(trainer.strategy, dict) else str(trainer.strategy)
     if trainer.accelerator == "cpu" and str(kind).startswith(("fsdp", "deepspeed")):
@@ -254,6 +260,16 @@ def prepare(cfg: dict[str, Any]) -> Prepared:
         )
     check_inputs(cfg, data)  # every missing dataset / weights folder at once, with what to fetch
     embodiment = sel["embodiment"].cls(sel["embodiment"].config)
+    if source is not None and init.norm_stats == "policy":
+        from plug_vla.embodiments.transforms import StatsError
+
+        try:  # set before the data module, which then keeps them instead of computing the data's
+            embodiment.set_stats(source.stats)
+        except StatsError as e:
+            raise ConfigError(
+                f"init.policy: {source.path / 'stats.json'} does not fit embodiment {embodiment.name} "
+                f"as the recipe declares it ({e}); fix the recipe's embodiment or set init.norm_stats=data"
+            ) from e
     horizon = int(getattr(sel["head"].config, "horizon", cfg.get("horizon", 1)))
     if data.horizon is None:
         data.horizon = horizon
@@ -265,9 +281,23 @@ def prepare(cfg: dict[str, Any]) -> Prepared:
         preflight(data, embodiment)
     dm = VLADataModule(data, embodiment)
     dm.setup()  # opens datasets, computes model-space stats (train split only) into the embodiment
-    policy = build_policy(cfg, stats=embodiment.stats)
+    policy = build_policy(
+        cfg, stats=embodiment.stats, assets=None if source is None else source.path / "assets"
+    )
+    if source is not None:
+        from plug_vla.core.io import IntegrityError
+
+        try:
+            policy.load_weights(source.path)
+        except IntegrityError as e:
+            why = "; ".join(source.differences) or "no setting differs by name"
+            raise ConfigError(
+                f"init.policy: the recipe builds another network than {source.path}: {e}. "
+                f"Recipe vs policy settings: {why}"
+            ) from e
+        log.info("init: weights from %s, stats from the %s", source.path, init.norm_stats)
     check_wrapped(trainer.strategy, policy)
-    return Prepared(cfg, data, trainer, ev, run, dm, policy, strategy)
+    return Prepared(cfg, data, trainer, ev, run, dm, policy, strategy, source)
 
 
 def normalized_action_chunks(embodiment: Any, dm: Any, max_chunks: int = 50_000) -> Any:
@@ -380,9 +410,9 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
                 (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
             except Exception:  # pragma: no cover - yaml is a convenience copy
                 pass
-        if p.policy.head.needs_fit:
+        if p.policy.head.needs_fit and p.init is None:  # a fine-tune keeps its directory's vocabulary
             p.policy.head.fit(normalized_action_chunks(p.policy.embodiment, p.datamodule))
-        if hasattr(p.policy.backbone, "fit_text"):
+        if hasattr(p.policy.backbone, "fit_text") and p.init is None:
             p.policy.backbone.fit_text(p.datamodule.tasks())
         t = p.trainer
         loggers: list[Any] = []

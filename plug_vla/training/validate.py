@@ -14,6 +14,8 @@ from plug_vla.compose.components import plain, select
 from plug_vla.compose.policy import OptimConfig
 from plug_vla.core.config import bind
 from plug_vla.core.registry import BACKBONES, EMBODIMENTS, HEADS, SIMS
+from plug_vla.training.init import describe as describe_init
+from plug_vla.training.init import read_init
 from plug_vla.training.strategies import make_strategy, strategy_kwargs
 from plug_vla.training.train import SECTIONS, missing_inputs
 
@@ -22,8 +24,9 @@ def validate_recipe(cfg: Mapping[str, Any]) -> list[str]:
     """Resolve every component and bind every argument without building weights."""
     cfg = plain(cfg)
     lines = []
+    selected = {}
     for kind, reg in (("embodiment", EMBODIMENTS), ("backbone", BACKBONES), ("head", HEADS)):
-        sel = select(kind, reg, cfg.get(kind))
+        sel = selected[kind] = select(kind, reg, cfg.get(kind))
         entry = reg.entry(sel.name)
         lines.append(
             f"{kind:<11} {sel.name:<18} {entry.dist} {entry.version}  {type(sel.config).__name__} ok"
@@ -32,6 +35,9 @@ def validate_recipe(cfg: Mapping[str, Any]) -> list[str]:
     lines.append("optim       bound ok")
     bound = {key: bind(cls, cfg.get(key) or {}, where=key) for key, cls in SECTIONS.items()}
     lines.append(f"{'/'.join(SECTIONS)}  bound ok")
+    source = read_init(bound["init"], selected)  # the same checks as train's, weights aside
+    if source is not None:
+        lines += describe_init(source, bound["init"])
     strategy = bound["trainer"].strategy
     if isinstance(strategy, Mapping):
         name, kw = strategy_kwargs(strategy)
