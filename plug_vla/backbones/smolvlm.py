@@ -41,7 +41,6 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from plug_vla.backbones.hf_vlm import (
@@ -52,6 +51,7 @@ from plug_vla.backbones.hf_vlm import (
     preset_param_counts_for,
     standin_tokenizer,
 )
+from plug_vla.core.attention import apply_rope, rope_cos_sin, softcap_attention
 from plug_vla.core.config import ConfigError
 from plug_vla.core.contracts import ContractError
 
@@ -483,7 +483,7 @@ class SmolVLMBackbone(HFVLMBackbone):
             q = a.q_proj(h).view(b, n, heads, self.head_dim).transpose(1, 2)
             k = a.k_proj(h).view(b, n, self.kv_heads, self.head_dim).transpose(1, 2)
             v = a.v_proj(h).view(b, n, self.kv_heads, self.head_dim).transpose(1, 2)
-            k, q = rotate_half_rope(k, *cos_sin), rotate_half_rope(q, *cos_sin)
+            k, q = apply_rope(k, *cos_sin), apply_rope(q, *cos_sin)
             if record is not None:
                 record[id(a)] = (k, v)
             rep = heads // self.kv_heads
@@ -502,32 +502,6 @@ class SmolVLMBackbone(HFVLMBackbone):
         text = self.text_config
         params = getattr(text, "rope_parameters", None) or {}
         return float(params.get("rope_theta", getattr(text, "rope_theta", 10_000.0)))
-
-
-# G0Tiny's attention pieces. The flow head's pattern g0tiny has its own copy (plug_vla/heads/flow_g0tiny.py):
-# components stay blind to each other, and these are a few lines.
-def rope_cos_sin(pos: Tensor, head_dim: int, base: float) -> tuple[Tensor, Tensor]:
-    """(B, L) positions -> (B, L, head_dim) float32 cos/sin, frequencies ``base^(-2i/d)`` (Llama order)."""
-    inv = 1.0 / (
-        base ** (torch.arange(0, head_dim, 2, dtype=torch.int64, device=pos.device).float() / head_dim)
-    )
-    freqs = (inv[None, :, None].expand(pos.shape[0], -1, 1) @ pos[:, None, :].float()).transpose(1, 2)
-    emb = torch.cat((freqs, freqs), dim=-1)
-    return emb.cos(), emb.sin()
-
-
-def rotate_half_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """RoPE of (B, heads, L, D) with (B, L, D) cos/sin, rotate-half form."""
-    c, s = cos[:, None].to(x.dtype), sin[:, None].to(x.dtype)
-    half = x.shape[-1] // 2
-    return x * c + torch.cat((-x[..., half:], x[..., :half]), dim=-1) * s
-
-
-def softcap_attention(q: Tensor, k: Tensor, v: Tensor, add_mask: Tensor, cap: float) -> Tensor:
-    """``softmax(tanh(q k^T / sqrt(D) / cap) * cap + mask)`` in float32, times v."""
-    w = torch.matmul(q, k.transpose(2, 3)) / math.sqrt(q.shape[-1])
-    w = torch.tanh(w / cap) * cap
-    return torch.matmul(F.softmax(w + add_mask, dim=-1, dtype=torch.float32).to(q.dtype), v)
 
 
 def preset_param_counts() -> dict[str, tuple[int, int, str]]:

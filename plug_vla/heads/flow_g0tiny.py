@@ -36,35 +36,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from plug_vla.core.attention import apply_rope, rope_cos_sin, softcap_attention
+
 SOFTCAP = 50.0
-
-
-def rope_cos_sin(pos: Tensor, head_dim: int, base: float) -> tuple[Tensor, Tensor]:
-    """(B, L) positions -> (B, L, head_dim) cos and sin in float32 (frequencies ``base^(-2i/d)``)."""
-    inv = 1.0 / (
-        base ** (torch.arange(0, head_dim, 2, dtype=torch.int64, device=pos.device).float() / head_dim)
-    )
-    freqs = (inv[None, :, None].expand(pos.shape[0], -1, 1) @ pos[:, None, :].float()).transpose(1, 2)
-    emb = torch.cat((freqs, freqs), dim=-1)
-    return emb.cos(), emb.sin()
-
-
-def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Rotate-half RoPE of (B, heads, L, D) with (B, L, D) cos/sin; result in x's dtype."""
-    c, s = cos[:, None].to(x.dtype), sin[:, None].to(x.dtype)
-    half = x.shape[-1] // 2
-    rot = torch.cat((-x[..., half:], x[..., :half]), dim=-1)
-    return (x * c + rot * s).to(x.dtype)
-
-
-def softcap_attention(q: Tensor, k: Tensor, v: Tensor, add_mask: Tensor, cap: float = SOFTCAP) -> Tensor:
-    """(B, h, Lq, D) queries over (B, h, Lk, D) keys: ``tanh(qk/sqrt(D)/cap)*cap + mask``, float32 softmax.
-
-    ``add_mask`` is additive (0 or the dtype's lowest value), broadcastable to (B, h, Lq, Lk)."""
-    w = torch.matmul(q, k.transpose(2, 3)) / math.sqrt(q.shape[-1])
-    w = torch.tanh(w / cap) * cap
-    w = F.softmax(w + add_mask, dim=-1, dtype=torch.float32).to(q.dtype)
-    return torch.matmul(w, v)
 
 
 def additive_mask(valid: Tensor, dtype: torch.dtype) -> Tensor:
@@ -147,7 +121,9 @@ class G0TinyLayer(nn.Module):
         q = apply_rope(q, *cos_sin)
         keys = torch.cat([*(c[0].to(k.dtype) for c in context), k], dim=2)
         values = torch.cat([*(c[1].to(v.dtype) for c in context), v], dim=2)
-        o = softcap_attention(q, repeat_heads(keys, a.heads), repeat_heads(values, a.heads), add_mask)
+        o = softcap_attention(
+            q, repeat_heads(keys, a.heads), repeat_heads(values, a.heads), add_mask, SOFTCAP
+        )
         x = x + a.o_proj(o.transpose(1, 2).reshape(b, n, a.heads * a.head_dim))
         x = x + self.mlp(self.post_attention_layernorm(x))
         return x, (k, v)
