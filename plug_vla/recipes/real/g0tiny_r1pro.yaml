@@ -9,8 +9,8 @@
 #   plug-vla import galaxea playground/Pretrained_models/G0Tiny_260120 runs/g0tiny_imported \
 #       --tokenizer playground/Pretrained_models/SmolVLM2-500M-Video-Instruct
 # (docs/SEEDS.md, "GalaxeaVLA G0Tiny"). As written, this recipe starts from the SmolVLM2 weights with a
-# fresh expert; starting a fine-tune from the imported directory needs the trainer's init-from-policy
-# support (not in this recipe yet: see docs/SEEDS.md).
+# fresh expert; `init.policy=runs/g0tiny_imported` starts it from the imported G0Tiny instead (its
+# weights, and its statistics unless init.norm_stats=data: G0Tiny's use_pretrained_norm_stats).
 defaults:
   - /backbone: smolvlm2_500m
   - /head: flow
