@@ -132,3 +132,16 @@ def test_a_recipe_of_another_network_stops_before_training(
     with pytest.raises(ConfigError, match=r"head\.width: recipe 8, policy 6"):
         prepare(cfg)
     assert not (tmp_path / "run").exists()
+
+
+def test_validate_names_the_component_a_starvla_import_differs_in(starvla_policy_dir: Path) -> None:
+    """The LIBERO recipe's OFT head is plug_vla's `oft`; the StarVLA import's is `starvla_oft`:
+    `plug-vla validate` says so (and what to set) without building a weight."""
+    from plug_vla.compose.recipes import compose_recipe, resolve
+    from plug_vla.training.validate import validate_recipe
+
+    cfg = resolve(compose_recipe("libero/er15_oft", [f"++init.policy='{starvla_policy_dir}'"]))
+    with pytest.raises(
+        ConfigError, match=r"init.policy: head is 'oft' in the recipe but 'starvla_oft'.*head=starvla_oft"
+    ):
+        validate_recipe(cfg)
