@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from plug_vla.core.config import ConfigError
+from plug_vla.importers import load_exact
 
 R1PRO_KEYS = ("left_ee_pose", "left_gripper", "right_ee_pose", "right_gripper", "torso")
 R1PRO_RAW = {"left_ee_pose": 7, "left_gripper": 1, "right_ee_pose": 7, "right_gripper": 1, "torso": 4}
@@ -329,22 +330,7 @@ def convert(
     if not isinstance(sd, dict) or not any(str(k).startswith("model.") for k in sd):
         raise ConfigError(f"{wpath}: not a GalaxeaZeroPolicy state dict (no 'model.*' keys)")
     mapped = map_weights(sd, head["depth"])
-    own = policy.state_dict()
-    missing = sorted(set(own) - set(mapped))
-    unexpected = sorted(set(mapped) - set(own))
-    if missing or unexpected:
-        raise ConfigError(
-            f"{wpath}: weights do not match the network config.yaml describes: missing {missing[:6]}, "
-            f"unexpected {unexpected[:6]}"
-        )
-    bad = [k for k, v in mapped.items() if tuple(v.shape) != tuple(own[k].shape)]
-    if bad:
-        raise ConfigError(
-            f"{wpath}: shapes differ from config.yaml's network: "
-            + ", ".join(f"{k} {tuple(mapped[k].shape)} vs {tuple(own[k].shape)}" for k in bad[:4])
-        )
-    policy.load_state_dict({k: v.to(own[k].dtype) for k, v in mapped.items()}, strict=True)
-    return policy
+    return load_exact(policy, mapped, str(wpath), "config.yaml's network")
 
 
 def import_galaxea(

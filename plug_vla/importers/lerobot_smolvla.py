@@ -25,6 +25,7 @@ import torch
 from safetensors.torch import load_file
 
 from plug_vla.core.config import ConfigError
+from plug_vla.importers import load_exact
 
 LEROBOT_NORMS = {"MEAN_STD": "mean_std", "MIN_MAX": "min_max", "QUANTILES": "q01_q99", "IDENTITY": "identity"}
 STAT_FIELDS = {"mean_std": ("mean", "std"), "min_max": ("min", "max"), "q01_q99": ("q01", "q99")}
@@ -287,18 +288,4 @@ def convert(src: str | Path, *, vlm: str | Path | None = None) -> Any:
     )
     joint = {i for i, layer in enumerate(policy.head.layers) if layer.kind == "joint"}
     weights = map_weights(load_file(str(src / "model.safetensors")), joint)
-    own = policy.state_dict()
-    missing = sorted(set(own) - set(weights))
-    unexpected = sorted(set(weights) - set(own))
-    if missing or unexpected:
-        raise ConfigError(
-            f"weights do not match the built model: missing {missing[:6]}, unexpected {unexpected[:6]}"
-        )
-    bad = [k for k, v in weights.items() if tuple(v.shape) != tuple(own[k].shape)]
-    if bad:
-        raise ConfigError(
-            "shape mismatch: "
-            + ", ".join(f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in bad[:4])
-        )
-    policy.load_state_dict({k: v.to(own[k].dtype) for k, v in weights.items()}, strict=True)
-    return policy
+    return load_exact(policy, weights, "the SmolVLA checkpoint", "its config.json")

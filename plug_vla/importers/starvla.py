@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from plug_vla.core.config import ConfigError
+from plug_vla.importers import load_exact
 
 VLM_PREFIX = "qwen_vl_interface.model."
 HEAD_PREFIX = "action_model.model."
@@ -287,21 +288,7 @@ def convert(src: str | Path, *, base_vlm: str | Path | None = None, unnorm_key: 
             if first in weights and not torch.equal(weights[alias], weights[first]):
                 raise ConfigError(f"{ckpt}: {alias} differs from {first}, but the base VLM ties them")
             weights.pop(alias)
-    missing = sorted(set(own) - set(weights))
-    unexpected = sorted(set(weights) - set(own))
-    if missing or unexpected:
-        raise ConfigError(
-            f"{ckpt}: the state dict does not match the network built from {vlm / 'config.json'}: "
-            f"missing {missing[:5]}, unexpected {unexpected[:5]}"
-        )
-    bad = [k for k, v in weights.items() if tuple(v.shape) != tuple(own[k].shape)]
-    if bad:
-        raise ConfigError(
-            f"{ckpt}: shapes differ from the network built from {vlm / 'config.json'}: "
-            + ", ".join(f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in bad[:4])
-        )
-    policy.load_state_dict({k: v.to(own[k].dtype) for k, v in weights.items()}, strict=True)
-    return policy.eval()
+    return load_exact(policy, weights, str(ckpt), str(vlm / "config.json")).eval()
 
 
 def import_starvla(
