@@ -80,3 +80,12 @@ def masked_mean(x: Tensor, target: ActionTarget) -> Tensor:
         w = w * target.dim_mask.unsqueeze(1).to(x.dtype)
     w = w.expand_as(x)
     return (x * w).sum() / w.sum().clamp_min(1.0)
+
+
+def l1_regression_loss(pred: Tensor, target: ActionTarget) -> HeadLoss:
+    """L1 on normalized actions over real steps and dims (OFT's and StarVLA's loss), MSE as a metric."""
+    err = (pred - target.actions.to(pred.dtype)).abs()
+    loss = masked_mean(err, target)
+    with torch.no_grad():
+        mse = masked_mean(err.square(), target)
+    return HeadLoss(loss=loss, metrics={"l1": loss.detach(), "mse": mse})

@@ -18,6 +18,20 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 
+class RMSNorm(nn.Module):
+    """Llama's RMSNorm: normalized in float32, cast back, then scaled (transformers' LlamaRMSNorm)."""
+
+    def __init__(self, dim: int, eps: float) -> None:
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = x.float()
+        h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + self.eps)
+        return self.weight * h.to(x.dtype)
+
+
 def apply_preset(cfg: Any, presets: Mapping[str, Mapping[str, Any]]) -> None:
     """Fill a config dataclass from ``presets[cfg.preset]`` (call from ``__post_init__``).
 

@@ -54,6 +54,7 @@ from plug_vla.heads.blocks import (
     MLP,
     Attention,
     KVProjection,
+    RMSNorm,
     apply_preset,
     as_step_weights,
     beta_sample,
@@ -156,20 +157,6 @@ class LayerKVProjection(nn.Module):
             return y.view(b, n, self.heads, self.head_dim).transpose(1, 2)
 
         return proj(kv[0], self.k), proj(kv[1], self.v)
-
-
-class RMSNorm(nn.Module):
-    """Llama's RMSNorm: normalized in float32, cast back, then scaled (transformers' LlamaRMSNorm)."""
-
-    def __init__(self, dim: int, eps: float) -> None:
-        super().__init__()
-        self.eps = eps
-        self.weight = nn.Parameter(torch.ones(dim))
-
-    def forward(self, x: Tensor) -> Tensor:
-        h = x.float()
-        h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + self.eps)
-        return self.weight * h.to(x.dtype)
 
 
 def rope(x: Tensor, pos: Tensor, base: float) -> Tensor:

@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from plug_vla.core.attention import apply_rope, rope_cos_sin, softcap_attention
+from plug_vla.heads.blocks import RMSNorm
 
 SOFTCAP = 50.0
 
@@ -51,20 +52,6 @@ def additive_mask(valid: Tensor, dtype: torch.dtype) -> Tensor:
 def repeat_heads(x: Tensor, heads: int) -> Tensor:
     """(B, kv_heads, N, D) -> (B, heads, N, D): query head j reads K/V head j // (heads / kv_heads)."""
     return x.repeat_interleave(heads // x.shape[1], dim=1)
-
-
-class RMSNorm(nn.Module):
-    """Llama RMSNorm: normalized in float32, cast back, then scaled."""
-
-    def __init__(self, dim: int, eps: float) -> None:
-        super().__init__()
-        self.eps = eps
-        self.weight = nn.Parameter(torch.ones(dim))
-
-    def forward(self, x: Tensor) -> Tensor:
-        h = x.float()
-        h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + self.eps)
-        return self.weight * h.to(x.dtype)
 
 
 class _Attention(nn.Module):

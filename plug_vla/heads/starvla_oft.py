@@ -21,7 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from plug_vla.core.contracts import ActionChunk, ActionTarget, ContractError, Features, HeadLoss, Observation
-from plug_vla.heads.base import Head, HeadSpec, masked_mean
+from plug_vla.heads.base import Head, HeadSpec, l1_regression_loss
 from plug_vla.heads.blocks import apply_preset
 
 QUERIES = "action_queries"  # the Features.extras entry this head reads
@@ -106,12 +106,7 @@ class StarVLAOFTHead(Head):
 
     def loss(self, features: Features, obs: Observation, target: ActionTarget) -> HeadLoss:
         target.check(self.horizon, self.action_dim)
-        pred = self.predict(features)
-        err = (pred - target.actions.to(pred.dtype)).abs()
-        loss = masked_mean(err, target)
-        with torch.no_grad():
-            mse = masked_mean(err.square(), target)
-        return HeadLoss(loss=loss, metrics={"l1": loss.detach(), "mse": mse})
+        return l1_regression_loss(self.predict(features), target)
 
     @torch.no_grad()
     def sample(
