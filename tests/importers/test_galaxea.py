@@ -108,10 +108,14 @@ def test_normalization_round_trip_matches_galaxea(imported: Any, ref: dict[str, 
         torch.testing.assert_close(g, want, atol=1e-6, rtol=1e-6, msg=k)
 
 
-def test_full_size_parameter_count() -> None:
+def test_full_size_parameter_count(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """G0Tiny at g0tiny.yaml size on the meta device: 405,279,288 parameters, as GalaxeaVLA builds it
-    (the fixture script counted its GalaxeaZeroPolicy; the proprio mixture is the action mixture)."""
+    (the fixture script counted its GalaxeaZeroPolicy; the proprio mixture is the action mixture),
+    both from the components and as ``plug-vla show policy`` prints it for a config-only directory."""
+    import json
+
     from plug_vla.backbones.smolvlm import SmolVLMBackbone, SmolVLMBackboneConfig
+    from plug_vla.cli.main import main
     from plug_vla.embodiments.r1pro_eef_torso import R1ProEefTorso, R1ProEefTorsoConfig
     from plug_vla.heads.base import HeadSpec
     from plug_vla.heads.flow import FlowHead, FlowHeadConfig
@@ -132,6 +136,18 @@ def test_full_size_parameter_count() -> None:
         head = FlowHead(FlowHeadConfig(preset="g0tiny"), spec)
     n = sum(p.numel() for p in {id(p): p for m in (bb, head) for p in m.parameters()}.values())
     assert n == ref_count
+    nodes = {
+        "backbone": {"name": "smolvlm", "preset": "g0tiny", "prefix": "g0tiny"},
+        "head": {"name": "flow", "preset": "g0tiny"},
+        "embodiment": {"name": "r1pro_eef_torso", "convention": "g0tiny"},
+    }
+    (tmp_path / "config.json").write_text(json.dumps(nodes))  # no weights: counted all the same
+    assert main(["show", "policy", str(tmp_path)]) == 0
+    rows = {}
+    for line in capsys.readouterr().out.splitlines()[1:]:
+        label, _, count = line.rpartition(" ")
+        rows[label.strip()] = int(count.replace(",", ""))
+    assert rows["total"] == ref_count == rows["backbone"] + rows["head"]
 
 
 def test_import_errors(tmp_path: Path) -> None:
