@@ -8,6 +8,15 @@ from typing import Any
 from plug_vla.core.config import ConfigError
 
 
+def move_prefix(key: str, moves: Mapping[str, str] | Any) -> str | None:
+    """``key`` with its first matching source prefix replaced (``moves``: (src, dst) pairs or a
+    mapping), or None when no prefix matches: the caller lists such keys as having no place."""
+    for a, b in moves.items() if isinstance(moves, Mapping) else moves:
+        if key.startswith(a):
+            return b + key[len(a) :]
+    return None
+
+
 def load_exact(policy: Any, weights: Mapping[str, Any], where: str, built: str) -> Any:
     """Load mapped ``weights`` into ``policy`` strictly, or stop naming the first keys that differ.
 

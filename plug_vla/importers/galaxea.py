@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from plug_vla.core.config import ConfigError
-from plug_vla.importers import load_exact
+from plug_vla.importers import load_exact, move_prefix
 
 R1PRO_KEYS = ("left_ee_pose", "left_gripper", "right_ee_pose", "right_gripper", "torso")
 R1PRO_RAW = {"left_ee_pose": 7, "left_gripper": 1, "right_ee_pose": 7, "right_gripper": 1, "torso": 4}
@@ -278,12 +278,10 @@ def map_weights(sd: dict[str, torch.Tensor], layers: int) -> dict[str, torch.Ten
                     "this checkpoint does not (not supported)"
                 )
             continue
-        for a, b in moves:
-            if k.startswith(a):
-                out[b + k[len(a) :]] = v
-                break
-        else:
+        if (dst := move_prefix(k, moves)) is None:
             left.append(k)
+        else:
+            out[dst] = v
     if left:
         raise ConfigError(f"checkpoint tensors with no place in the imported policy: {left[:8]}")
     return out

@@ -25,7 +25,7 @@ import torch
 from safetensors.torch import load_file
 
 from plug_vla.core.config import ConfigError
-from plug_vla.importers import load_exact
+from plug_vla.importers import load_exact, move_prefix
 
 LEROBOT_NORMS = {"MEAN_STD": "mean_std", "MIN_MAX": "min_max", "QUANTILES": "q01_q99", "IDENTITY": "identity"}
 STAT_FIELDS = {"mean_std": ("mean", "std"), "min_max": ("min", "max"), "q01_q99": ("q01", "q99")}
@@ -239,13 +239,10 @@ def map_weights(sd: dict[str, torch.Tensor], joint_layers: set[int]) -> dict[str
                 ] = v
             else:
                 left.append(k)
+        elif (dst := move_prefix(k, SMALL)) is None:
+            left.append(k)
         else:
-            for a, b in SMALL.items():
-                if k.startswith(a):
-                    out[b + k[len(a) :]] = v
-                    break
-            else:
-                left.append(k)
+            out[dst] = v
     if left:
         raise ConfigError(f"checkpoint tensors with no place in the imported policy: {left[:8]}")
     return out
