@@ -16,9 +16,9 @@ with chunked policies):
 still come from the old chunk (they would run while the robot waits), in replan and rtc modes.
 
 ``ChunkExecution`` is the one typed option every command reads (``eval.chunking`` in a recipe,
-``chunking.mode=ensemble`` on the ``plug-vla eval`` line, the demo's evaluation); ``executor()``
-turns it into a ``ChunkExecutor`` over any predictor, so the commands cannot disagree on what a
-mode means.
+``chunking.mode=ensemble`` on the ``plug-vla eval`` line, the demo's evaluation, ``--chunking
+mode=ensemble`` on ``plug-vla serve`` and ``plug-vla predict``); ``executor()`` turns it into a
+``ChunkExecutor`` over any predictor, so the commands cannot disagree on what a mode means.
 """
 
 from __future__ import annotations
@@ -36,6 +36,15 @@ from torch import Tensor
 Predictor = Callable[[Any, Tensor | None, Tensor | None], Tensor]
 Schedule = Literal["exp", "linear", "ones"]
 Mode = Literal["replan", "ensemble", "rtc"]
+
+# the --chunking flag of `plug-vla serve` and `plug-vla predict` (eval takes chunking.KEY=VALUE)
+CLI_HELP = (
+    "how chunks are executed, ChunkExecution's fields as KEY=VALUE (repeatable): mode=replan|ensemble|rtc, "
+    "execute=K (actions per chunk before predicting again; default: whole chunk for replan, 1 for "
+    "ensemble, half for rtc), delay=N (replan/rtc: old actions that still run after a replan), "
+    "ensemble_decay=M (ensemble weights exp(-M i), i = 0 for the OLDEST chunk, normalized), "
+    "schedule=exp|linear|ones (rtc's inpainting weights); same keys as `plug-vla eval chunking.KEY=VALUE`"
+)
 
 
 def third_difference(actions: Tensor | np.ndarray) -> Tensor:
@@ -238,6 +247,25 @@ class ChunkExecution:
             raise
         except ValueError as e:
             raise ConfigError(str(e)) from None
+
+    @classmethod
+    def from_cli(cls, items: list[str] | None, flag: str = "--chunking") -> ChunkExecution | None:
+        """``["mode=ensemble", "execute=2"]`` (a command's repeated ``--chunking``) -> the option;
+        None when the flag was not given. Values are YAML scalars; a bad key or value names it."""
+        if not items:
+            return None
+        import yaml
+
+        from plug_vla.core.config import ConfigError
+
+        node: dict[str, Any] = {}
+        for it in items:
+            k, eq, v = it.partition("=")
+            k = k.strip().removeprefix("chunking.")
+            if not eq or not k:
+                raise ConfigError(f"{flag} {it!r}: expected KEY=VALUE, e.g. {flag} mode=ensemble")
+            node[k] = yaml.safe_load(v)
+        return cls.from_options(node, None, where=flag)
 
     def with_default_execute(self, replan_every: int | None) -> ChunkExecution:
         """This option with ``execute`` taken from the older ``replan_every`` where it names none

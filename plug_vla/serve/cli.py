@@ -48,7 +48,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         torch_threads=args.torch_threads, log_requests=not args.quiet,
         wire=args.wire, unnorm_key=args.unnorm_key, ckpt_path=str(Path(args.policy_dir).resolve()),
     )  # fmt: skip
-    server = PolicyServer(policy, cfg, safety_factory=load_safety(args.safety, policy))
+    from plug_vla.heads.chunking import ChunkExecution
+    from plug_vla.serve.chunk_hook import chunk_factory
+
+    chunking = ChunkExecution.from_cli(args.chunking)
+    filters = chunk_factory(chunking, int(policy.head.horizon), load_safety(args.safety, policy))
+    server = PolicyServer(policy, cfg, safety_factory=filters)
     if args.host not in ("127.0.0.1", "localhost", "::1") and not cfg.api_key:
         print(
             f"warning: serving on {args.host} without an API key: anyone who reaches this port can drive "
@@ -60,6 +65,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     def ready(host: str, port: int) -> None:
         auth = " (API key required)" if cfg.api_key else ""
         print(f"server listening on {host}:{port}{auth}", flush=True)
+        if chunking is not None:
+            print(f"  each reply: {chunking.describe(int(policy.head.horizon))} (--chunking)", flush=True)
         print(
             f"  embodiment {server.metadata['embodiment']}, horizon {server.metadata['horizon']}, "
             f"action dim {server.metadata['action_dim']}, health check http://{host}:{port}/healthz",
@@ -115,6 +122,17 @@ def add_parser(sub: Any) -> None:
         help="apply plug_vla.serve.safety's SafetyFilter to every chunk (one per connection): a YAML/JSON file "
         "of SafetyConfig fields plus optional fk: panda and executed_steps: K (the client's replan "
         "interval), or 'default'",
+    )
+    from plug_vla.heads.chunking import CLI_HELP
+
+    s.add_argument(
+        "--chunking",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=CLI_HELP + ". With it, each connection's replies are stitched by plug_vla.serve.chunk_hook: "
+        "every reply holds the `execute` actions to run next (the client runs them all, then asks again); "
+        "without it, every reply is the whole chunk. mode=rtc is refused (it needs the head in process)",
     )
     s.add_argument("--default-prompt", default=None, help="instruction used when a request sends none")
     s.add_argument(
