@@ -24,6 +24,8 @@ EXAMPLES = """examples:
   plug-vla train demo/pick head=flow trainer.max_steps=200
   plug-vla eval runs/demo-pick/<time>/policy sim=mujoco episodes=20
   plug-vla eval --no-policy sim=libero suite=libero_goal task_ids=[1,8] episodes=50 cameras=false
+  plug-vla eval <policy> sim=libero sim.suite=libero_all    4 suites x 10 tasks x 50 episodes
+  plug-vla eval --server ws://127.0.0.1:8000 sim=libero  the policy only in `plug-vla serve`
   plug-vla cp demo/pick my_recipe.yaml            copy a recipe for editing
 """
 
@@ -198,7 +200,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from plug_vla.training.train import train
 
     cfg = resolve(compose_recipe(args.recipe, args.overrides))
-    result = train(cfg)
+    result = train(cfg, command=["plug-vla", "train", args.recipe, *args.overrides])
     print(json.dumps(result, indent=1))
     return 0
 
@@ -206,28 +208,51 @@ def cmd_train(args: argparse.Namespace) -> int:
 EVAL_KEYS = {"sim", "episodes", "workers", "seed", "out", "replan_every", "video", "actors", "task"}
 
 
+def _embodiment_name(policy: Any) -> str:
+    """The registry name of the embodiment a policy (local, or a server's metadata) was trained for."""
+    sel = getattr(policy.embodiment, "selected", None)
+    if sel is not None:
+        return str(sel.name)
+    return str((getattr(policy, "metadata", None) or {}).get("embodiment") or policy.embodiment.name)
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from plug_vla.core.config import ConfigError
     from plug_vla.evaluation.evaluate import (
-        Job,
+        checkpoint_label,
+        default_out_dir,
+        eval_episodes,
         format_suite_table,
         format_table,
         make_sim,
+        plan_jobs,
+        results_dir,
         run_jobs,
         save_records,
+        sim_suites,
         success_table,
         suite_table,
     )
 
     overrides = list(args.overrides)
-    policy_dir: Path | None = None
-    if args.no_policy:
-        if args.policy_dir is not None:  # the first key=value lands in the optional positional
-            overrides.insert(0, args.policy_dir)
-    elif args.policy_dir is None or "=" in args.policy_dir:
-        raise ConfigError("eval: give a policy directory, or --no-policy for the expert / zero actors only")
-    else:
-        policy_dir = Path(args.policy_dir)
+    first = args.policy_dir
+    if first is not None and (args.no_policy or "=" in first):  # a key=value in the optional positional
+        overrides.insert(0, first)
+        first = None
+    if args.no_policy and args.server:
+        raise ConfigError("eval: --no-policy runs the expert / zero actors only; --server needs a policy")
+    if first is None and not (args.no_policy or args.server):
+        raise ConfigError(
+            "eval: give a policy directory, --server URL (a running plug-vla serve), or --no-policy for "
+            "the expert / zero actors only"
+        )
+    policy_dir = None
+    if first is not None:  # a policy directory, a training checkpoint or a run directory
+        from plug_vla.evaluation.lerobot_policy import eval_policy_path
+
+        policy_dir, how = eval_policy_path(first)
+        if how:
+            print(f"policy: {how}")
     kv = _kv(overrides)
     # chunking.mode=ensemble chunking.execute=1 ...: plug_vla.heads.chunking.ChunkExecution's fields
     chunk_node = {k.removeprefix("chunking."): v for k, v in kv.items() if k.startswith("chunking.")}
@@ -237,41 +262,58 @@ def cmd_eval(args: argparse.Namespace) -> int:
     for k, v in kv.items():
         if k not in EVAL_KEYS:
             sim_node[k.removeprefix("sim.")] = v
-    policy = None
-    recipe_sim: dict[str, Any] = {}
+    policy = None  # the policy loaded here (never with --server alone: no weights in this process)
     if policy_dir is not None:
         from plug_vla.evaluation.lerobot_policy import load_eval_policy
 
         policy = load_eval_policy(policy_dir)  # a plug_vla or a lerobot (ACT, Diffusion) policy directory
-        recipe_sim = dict(policy.meta.recipe.get("sim") or {}) if policy.meta else {}
+    remote = None
+    if args.server:
+        from plug_vla.serve.client import RemotePolicy
+
+        if policy is not None:  # the local embodiment checked against the server's metadata
+            remote = RemotePolicy(args.server, embodiment=policy.embodiment, horizon=policy.head.horizon)
+        else:  # everything the client needs from the server's metadata
+            remote = RemotePolicy(args.server)
+            remote.require_description()
+    acting = remote if remote is not None else policy
+    meta = getattr(policy, "meta", None)
+    recipe = (meta.recipe if meta is not None else None) or (remote.recipe if remote is not None else {})
+    recipe_sim = dict(recipe.get("sim") or {})
     name = opts.get("sim") or recipe_sim.get("name")
     if not name:
         raise ConfigError("sim: which simulator? (sim=<name>; see plug-vla list sims)")
-    actors = opts.get("actors", "policy" if policy is not None else "expert,zero")
+    actors = opts.get("actors", "policy" if acting is not None else "expert,zero")
     actors = actors.split(",") if isinstance(actors, str) else list(actors)
-    if policy is None and (bad := [a for a in actors if a not in ("expert", "zero")]):
+    if acting is None and (bad := [a for a in actors if a not in ("expert", "zero")]):
         raise ConfigError(f"actors {bad} need a policy directory; --no-policy runs expert and zero only")
     base = recipe_sim if recipe_sim.get("name") == name else {}
     sim_node = {**{k: v for k, v in base.items() if k != "name"}, **sim_node, "name": name}
-    env = make_sim(sim_node)  # validates the sim config before any episode
-    if policy is not None and hasattr(policy, "check_sim"):
-        policy.check_sim(env)  # a lerobot policy: its input keys against the sim's observation keys
-    elif policy is not None and env.embodiment != policy.embodiment.selected.name:
-        raise ConfigError(
-            f"sim {name!r} emits embodiment {env.embodiment!r} observations, but the policy was trained for "
-            f"{policy.embodiment.selected.name!r}"
-        )
-    protocol = getattr(env, "protocol", None)  # LIBERO's client protocol (plug_vla/sims/libero.py)
-    if policy is not None and protocol is not None and protocol.policy_image_size is not None:
-        s = protocol.policy_image_size
-        bad = [c.name for c in policy.embodiment.cameras() if tuple(c.shape[1:]) != (s, s)]
-        if bad:
+    plans = []  # (sim node, task indices, per-task episodes, suite) per suite of sim.suite=[...]
+    protocol, open_loop = None, False
+    for node in sim_suites(sim_node):
+        env = make_sim(node)  # validates each suite's sim config before any episode
+        if acting is not None and hasattr(acting, "check_sim"):
+            acting.check_sim(env)  # a lerobot policy: its input keys against the sim's observation keys
+        elif acting is not None and env.embodiment != _embodiment_name(acting):
             raise ConfigError(
-                f"sim.protocol={protocol.name} hands the policy {s} x {s} frames, but its cameras {bad} "
-                f"declare {[list(c.shape) for c in policy.embodiment.cameras() if c.name in bad]}: set "
-                f"embodiment image_shapes to {s} (a StarVLA import does) or use sim.protocol=plug_vla"
+                f"sim {name!r} emits embodiment {env.embodiment!r} observations, but the policy was trained "
+                f"for {_embodiment_name(acting)!r}"
             )
-    open_loop = bool(getattr(env, "open_loop_chunks", False))
+        protocol = getattr(env, "protocol", None)  # LIBERO's client protocol (plug_vla/sims/libero.py)
+        if acting is not None and protocol is not None and protocol.policy_image_size is not None:
+            s = protocol.policy_image_size
+            bad = [c.name for c in acting.embodiment.cameras() if tuple(c.shape[1:]) != (s, s)]
+            if bad:
+                raise ConfigError(
+                    f"sim.protocol={protocol.name} hands the policy {s} x {s} frames, but its cameras {bad} "
+                    f"declare {[list(c.shape) for c in acting.embodiment.cameras() if c.name in bad]}: set "
+                    f"embodiment image_shapes to {s} (a StarVLA import does) or use sim.protocol=plug_vla"
+                )
+        open_loop = bool(getattr(env, "open_loop_chunks", False))
+        per_task = bool(getattr(env, "episodes_per_task", False))
+        plans.append((node, [t.index for t in env.tasks()], per_task, getattr(env, "suite_name", None)))
+        env.close()
     if open_loop and chunk_node:
         raise ConfigError(
             f"chunking.*: sim.protocol={protocol.name if protocol else '?'} executes each chunk whole "
@@ -282,31 +324,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
             f"replan_every: sim.protocol={protocol.name if protocol else '?'} executes each chunk whole "
             "(one request per chunk); drop replan_every, or use sim.protocol=plug_vla"
         )
-    tasks = [t.index for t in env.tasks()]
-    per_task = bool(getattr(env, "episodes_per_task", False))
-    env.close()
-    episodes = int(opts.get("episodes", 10))
+    recipe_eval = dict(recipe.get("eval") or {}) if acting is not None else {}
+    episodes, episodes_src = eval_episodes(opts.get("episodes"), recipe_eval, name)
     seed0 = int(opts.get("seed", 1_000_000))
-    default_out = policy_dir.parent / "eval" / name if policy_dir else Path("outputs") / "eval" / name
-    out = Path(opts.get("out") or default_out)
-    only_task = opts.get("task")
+    out = Path(opts.get("out") or default_out_dir(policy_dir, name))
+    label = checkpoint_label(policy_dir) if policy_dir is not None else "no_policy"
+    if remote is not None and policy_dir is None:
+        label = remote.checkpoint
     video = opts.get("video", True)
-    n_video = (1 if per_task else 3) if video is True else int(video or 0)
-    jobs = []
-    if per_task:  # N official episodes of every task (LIBERO's protocol): episode i = init state i
-        for task in [int(only_task)] if only_task is not None else tasks:  # task-major: one env build each
-            for actor in actors:
-                for i in range(episodes):
-                    vid = str(out / f"{actor}_task{task}_ep{i:03d}.mp4") if i < n_video else None
-                    jobs.append(Job(seed=seed0 + i, task=task, actor=actor, video=vid, init_state=i))
-    for actor in actors if not per_task else ():
-        for i in range(episodes):
-            task = int(only_task) if only_task is not None else tasks[i % len(tasks)]
-            vid = str(out / f"{actor}_ep{i:03d}.mp4") if i < n_video else None
-            jobs.append(Job(seed=seed0 + i, task=task, actor=actor, video=vid))
+    per_task_any = any(p[2] for p in plans)
+    n_video = (1 if per_task_any else 3) if video is True else int(video or 0)
     from plug_vla.heads.chunking import ChunkExecution
 
-    recipe_eval = (policy.meta.recipe.get("eval") or {}) if policy is not None and policy.meta else {}
     # the interval the recipe trained for and evaluated with (eval.replan_every), not the whole chunk
     replan = opts.get("replan_every", recipe_eval.get("replan_every"))
     chunking = ChunkExecution.from_options(
@@ -314,7 +343,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     )
     if open_loop:  # the sim's client protocol wins over the recipe's eval section: whole chunks
         chunking = ChunkExecution.from_options({}, None)
-    if policy is not None:
+    if acting is not None:
         src = (
             f"sim.protocol={protocol.name}"
             if open_loop and protocol is not None
@@ -328,25 +357,35 @@ def cmd_eval(args: argparse.Namespace) -> int:
             if recipe_eval.get("replan_every")
             else "the default"
         )
-        print(f"{chunking.describe(policy.head.horizon)} ({src})")
-    if args.server:
-        if policy is None:
-            raise ConfigError("--server needs a policy directory (its embodiment and horizon)")
-        from plug_vla.serve.client import RemotePolicy
-
-        remote = RemotePolicy(args.server, embodiment=policy.embodiment, horizon=policy.head.horizon)
-        recs = run_jobs(jobs, sim_node, policy=remote, workers=0, chunking=chunking)
-    else:
-        workers = int(opts.get("workers", 0))
-        recs = run_jobs(
-            jobs, sim_node, policy=policy, policy_dir=policy_dir, workers=workers, chunking=chunking
-        )
-    save_records(recs, out)
+        print(f"{chunking.describe(acting.head.horizon)} ({src})")
+    print(f"{episodes} episodes{' per task' if per_task_any else ''} ({episodes_src})")
+    recs, dirs = [], []
+    for node, tasks, per_task, suite in plans:
+        where = results_dir(out, suite, label)
+        only = opts.get("task")
+        jobs = plan_jobs(
+            tasks, actors, episodes, where, per_task=per_task, seed0=seed0,
+            only_task=None if only is None else int(only), n_video=n_video,
+        )  # fmt: skip
+        if remote is not None:
+            part = run_jobs(jobs, node, policy=remote, workers=0, chunking=chunking, desc=suite or "eval")
+        else:
+            workers = int(opts.get("workers", 0))
+            part = run_jobs(
+                jobs, node, policy=policy, policy_dir=policy_dir, workers=workers, chunking=chunking,
+                desc=suite or "eval",
+            )  # fmt: skip
+        save_records(part, where)
+        recs += part
+        dirs.append(where)
+    if remote is not None:
+        remote.close()
     if any(r.suite for r in recs):
         print(format_suite_table(suite_table(recs)))
     else:
         print(format_table(success_table(recs)))
-    print(f"records and videos: {out}")
+    for where in dirs:
+        print(f"records and videos: {where}")
     return 0
 
 
@@ -415,13 +454,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_train)
 
     s = sub.add_parser("eval", help="closed-loop evaluation of a policy directory in a simulator")
-    s.add_argument("policy_dir", nargs="?", help="a policy directory (leave out with --no-policy)")
+    s.add_argument(
+        "policy_dir",
+        nargs="?",
+        help="a policy directory, a training checkpoint (<run>/checkpoints/stepN) or a run directory "
+        "(its final policy/, else its latest verified checkpoint); leave out with --no-policy or --server",
+    )
     s.add_argument(
         "overrides",
         nargs="*",
         help="sim=<name> episodes=N workers=N seed=N out=DIR actors=policy,expert,zero task=I video=N; "
         "other key=value pairs configure the sim (e.g. suite=libero_goal task_ids=[1,8]). "
-        "Sims with official episodes (LIBERO) run N episodes of every task.",
+        "Sims with official episodes (LIBERO) run N episodes of every task (default: the recipe's "
+        "eval.episodes, else the protocol's 50); sim.suite=[libero_goal,libero_10] or libero_all runs "
+        "several suites, each into OUT/<suite>/<checkpoint>/, and prints their mean.",
     )
     s.add_argument(
         "--no-policy",
@@ -429,7 +475,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="evaluate only the scripted expert and the zero-action baseline (actors=expert,zero)",
     )
     s.add_argument(
-        "--server", default=None, help="ws://host:port of a running `plug-vla serve` (policy out of process)"
+        "--server",
+        default=None,
+        help="ws://host:port of a running `plug-vla serve`: the policy runs there. Without a policy "
+        "directory, cameras, state, action dims, chunk size and the recipe's sim / eval sections come "
+        "from the server's metadata (no weights in this process)",
     )
     s.set_defaults(fn=cmd_eval)
 
@@ -463,6 +513,7 @@ def _extra_commands() -> list[Any]:
         ("plug_vla.cli.data", "add_parser"),
         ("plug_vla.cli.tokenizer", "add_parser"),
         ("plug_vla.serve.cli", "add_parser"),
+        ("plug_vla.cli.export", "add_parser"),
         ("plug_vla.importers.cli", "add_parser"),
         ("plug_vla.evaluation.predict", "add_parser"),
         ("plug_vla.evaluation.report", "add_parser"),
@@ -492,8 +543,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if strict_mode() and args.fn is not cmd_list:  # list reports them all, then fails
             check_plugins()
         return int(args.fn(args) or 0)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:  # train's TrainingInterrupted names the step and the resume command
+        print(str(e) or "interrupted", file=sys.stderr)
         return 130
     except _user_errors() as e:
         if args.verbose:

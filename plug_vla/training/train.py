@@ -11,17 +11,23 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
+import shlex
+import signal
+import sys
+import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import lightning as L
+
 from plug_vla.core.config import ConfigError, bind
 from plug_vla.data.datamodule import DataConfig
 from plug_vla.heads.chunking import ChunkExecution
-from plug_vla.training.init import InitConfig, InitSource, read_init
-from plug_vla.training.strategies import check_wrapped, make_strategy
+from plug_vla.training.init import InitConfig, InitSource
+from plug_vla.training.strategies import check_wrapped
 
 log = logging.getLogger(__name__)
 
@@ -220,46 +226,20 @@ KNOWN_KEYS = (
 
 
 def prepare(cfg: dict[str, Any]) -> Prepared:
-    """Everything that can fail on user input, with no files written."""
+    """Everything that can fail on user input, with no files written: first the checks ``plug-vla
+    validate`` runs (``validate.check_recipe``), then the inputs on disk, the datasets, the weights."""
     from plug_vla.compose.build import build_policy
-    from plug_vla.compose.components import select
-    from plug_vla.core.registry import REGISTRIES, did_you_mean
     from plug_vla.data.datamodule import VLADataModule
     from plug_vla.data.validate import check_datasets
+    from plug_vla.training.validate import check_recipe
 
-    for k in cfg:
-        if k not in KNOWN_KEYS:
-            raise ConfigError(f"{k}: unknown top-level recipe key.{did_you_mean(k, list(KNOWN_KEYS))}")
-    data = _section(cfg, "data", DataConfig)
-    trainer = _section(cfg, "trainer", TrainerConfig)
-    ev = _section(cfg, "eval", EvalConfig)
-    run = _section(cfg, "run", RunConfig)
-    import lightning as L
-
+    c = check_recipe(cfg)
+    cfg = c.cfg
+    data, trainer, ev, run, init = (c.sections[k] for k in ("data", "trainer", "eval", "run", "init"))
+    source, strategy = c.init, c.strategy
     L.seed_everything(run.seed, workers=True, verbose=False)  # weight init below draws from it
-    if not data.datasets:
-        raise ConfigError("data.datasets: no dataset given (data.datasets=[{root: ..., repo_id: ...}])")
-    # components first: unknown names and keys fail before any dataset is opened
-    sel = {
-        kind: select(kind, REGISTRIES[kind + "s"], cfg.get(kind))
-        for kind in ("embodiment", "backbone", "head")
-    }
-    init = _section(cfg, "init", InitConfig)
-    source = read_init(init, sel)  # manifest and component names, before any dataset is opened
-    strategy = make_strategy(trainer.strategy)
-    kind = trainer.strategy.get("name") if isinstance(trainer.strategy, dict) else str(trainer.strategy)
-    if trainer.accelerator == "cpu" and str(kind).startswith(("fsdp", "deepspeed")):
-        raise ConfigError(
-            f"trainer.strategy: Lightning runs {kind} on GPUs only (trainer.accelerator is cpu); "
-            "use trainer=cpu_ddp for several CPU processes"
-        )
-    if data.vlm is not None and data.vlm.path is not None and not sel["backbone"].cls.has_language_model:
-        raise ConfigError(
-            f"data.vlm: backbone {sel['backbone'].name!r} has no language model to co-train "
-            "on image+text data"
-        )
     check_inputs(cfg, data)  # every missing dataset / weights folder at once, with what to fetch
-    embodiment = sel["embodiment"].cls(sel["embodiment"].config)
+    embodiment = c.embodiment
     if source is not None and init.norm_stats == "policy":
         from plug_vla.embodiments.transforms import StatsError
 
@@ -270,11 +250,6 @@ def prepare(cfg: dict[str, Any]) -> Prepared:
                 f"init.policy: {source.path / 'stats.json'} does not fit embodiment {embodiment.name} "
                 f"as the recipe declares it ({e}); fix the recipe's embodiment or set init.norm_stats=data"
             ) from e
-    horizon = int(getattr(sel["head"].config, "horizon", cfg.get("horizon", 1)))
-    if data.horizon is None:
-        data.horizon = horizon
-    elif data.horizon != horizon:
-        raise ConfigError(f"data.horizon {data.horizon} != head.horizon {horizon}")
     if data.validate:
         check_datasets(data, embodiment)  # every problem with its key and episodes, or no training
     else:
@@ -375,11 +350,102 @@ class _DropAdverts(logging.Filter):
         return "litlogger" not in record.getMessage()
 
 
-def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
-    """Run a resolved recipe. Returns paths and final metrics."""
+ERROR_FILE = "error.txt"  # a failed run's traceback, in its run directory
+INTERRUPTED_FILE = "interrupted.txt"  # an interrupted run's step and resume command
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) during training: the step it stopped at, the kept run directory, and the
+    command that resumes it. A KeyboardInterrupt, so callers that stop on Ctrl-C still stop."""
+
+    def __init__(self, step: int, run_dir: Path, resume: str, checkpoint: str | None) -> None:
+        self.step, self.run_dir, self.resume, self.checkpoint = step, run_dir, resume, checkpoint
+        where = (
+            f"from checkpoint {checkpoint}"
+            if checkpoint
+            else "no checkpoint was written, so it starts again from step 0"
+        )
+        super().__init__(
+            f"interrupted at step {step}, resume with {resume}\n({where}; run directory kept: {run_dir})"
+        )
+
+
+def resume_command(command: Sequence[str] | None, cfg: dict[str, Any], run_dir: Path) -> str:
+    """The command line that continues this run: the one that started it with its run.dir and
+    run.resume overrides replaced (``++`` adds or overrides, whatever the recipe holds)."""
+    base = list(command or ["plug-vla", "train", str(cfg.get("recipe_name", "<recipe>"))])
+    base = [a for a in base if not a.lstrip("+~").startswith(("run.dir=", "run.resume="))]
+    return shlex.join([*base, f"++run.dir={run_dir.resolve()}", "++run.resume=auto"])
+
+
+class StopOnInterrupt(L.Callback):
+    """The first Ctrl-C finishes the optimizer step under way, writes a checkpoint there and stops
+    (so ``run.resume=auto`` continues from that very step); a second one stops at once through
+    Lightning's own handling (resume then continues from the newest checkpoint)."""
+
+    def __init__(self, checkpoint: Any) -> None:
+        self.checkpoint = checkpoint
+        self.requested = False
+        self._prev: Any = None
+
+    def install(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            self._prev = signal.signal(signal.SIGINT, self._on_sigint)
+
+    def uninstall(self) -> None:
+        if self._prev is not None:
+            signal.signal(signal.SIGINT, self._prev)
+            self._prev = None
+
+    def _on_sigint(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            self.uninstall()
+            raise KeyboardInterrupt
+        self.requested = True
+        print(
+            "\nCtrl-C: finishing this step and writing a checkpoint (Ctrl-C again stops at once)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        if not self.requested or (batch_idx + 1) % max(1, trainer.accumulate_grad_batches):
+            return
+        if trainer.global_step > 0:
+            self.checkpoint.save(trainer, pl_module)
+        trainer.should_stop = True
+
+
+def _latest_checkpoint(ckpt_dir: Path) -> str | None:
+    latest = ckpt_dir / "latest"
+    return str(ckpt_dir / latest.read_text().strip()) if latest.is_file() else None
+
+
+def _keep_failed(run_dir: Path, exc: BaseException, step: int) -> None:
+    """A failed run keeps its directory (config, logs, checkpoints) and says where it is."""
+    import traceback
+
+    text = "".join(traceback.format_exception(exc))
+    (run_dir / ERROR_FILE).write_text(f"training failed at step {step}\n\n{text}")
+    print(
+        f"training failed at step {step}; run directory kept: {run_dir} ({ERROR_FILE} holds the error)",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def train(
+    cfg: dict[str, Any], *, quiet: bool = False, command: Sequence[str] | None = None
+) -> dict[str, Any]:
+    """Run a resolved recipe. Returns paths and final metrics.
+
+    ``command``: the command line that started the run (``plug-vla train <recipe> <overrides>``),
+    from which an interruption's resume hint is made. A failure keeps the run directory with
+    ``error.txt``; Ctrl-C keeps it with ``interrupted.txt`` and raises ``TrainingInterrupted``."""
     for name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch"):
         logging.getLogger(name).addFilter(_DropAdverts())
-    import lightning as L
     import torch
     from lightning.pytorch.callbacks import LearningRateMonitor
     from lightning.pytorch.loggers import CSVLogger
@@ -396,11 +462,12 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
     # the environment and leaves writing the run's files to rank 0.
     child = not_rank_zero()
     run_dir = make_run_dir(cfg, p.run, child)
-    fresh = not run_dir.exists() and not child
     run_dir.mkdir(parents=True, exist_ok=True)
     set_env = not child
     if set_env:
         os.environ[RUN_DIR_ENV] = str(run_dir)
+    trainer: Any = None
+    stopper: StopOnInterrupt | None = None
     try:
         if not child:
             (run_dir / "config.json").write_text(json.dumps(cfg, indent=1, default=str))
@@ -426,23 +493,20 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
                 WandbLogger(project=t.wandb_project, save_dir=str(run_dir), offline=t.wandb_mode == "offline")
             )
         ckpt_dir = run_dir / "checkpoints"
-        callbacks: list[Any] = [
-            AtomicCheckpoint(ckpt_dir, every_n_steps=t.checkpoint_every_n_steps, keep=t.keep_checkpoints),
-            LearningRateMonitor(logging_interval="step"),
-        ]
+        checkpoint = AtomicCheckpoint(
+            ckpt_dir, every_n_steps=t.checkpoint_every_n_steps, keep=t.keep_checkpoints
+        )
+        stopper = StopOnInterrupt(checkpoint)
+        callbacks: list[Any] = [checkpoint, stopper, LearningRateMonitor(logging_interval="step")]
         if t.ema_decay is not None:
             from lightning.pytorch.callbacks import EMAWeightAveraging
 
-            if not 0.0 < t.ema_decay < 1.0:
-                raise ConfigError(f"trainer.ema_decay must be in (0, 1), got {t.ema_decay}")
             callbacks.append(EMAWeightAveraging(decay=t.ema_decay, update_starting_at_step=t.ema_start_step))
         if t.step_log != "off":
             callbacks.append(StepLog(run_dir / "steps.jsonl", batches=t.step_log == "batches"))
         callbacks += fault_callbacks()  # none unless a test sets PLUG_VLA_FAULT_NAN_AT
         sim_eval = None
         if p.eval.every_n_steps > 0:
-            if not cfg.get("sim"):
-                raise ConfigError("eval.every_n_steps > 0 needs a sim: node (sim=<name>)")
             sim_eval = SimEvalCallback(
                 p.eval.every_n_steps,
                 p.eval.episodes,
@@ -486,7 +550,14 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
             ckpt_path = str(point.path) if point.path else None
         elif p.run.resume:
             ckpt_path = p.run.resume
-        trainer.fit(p.policy, datamodule=p.datamodule, ckpt_path=ckpt_path)
+        if trainer.world_size == 1:  # ranks of a distributed run would stop at different steps
+            stopper.install()
+        try:
+            trainer.fit(p.policy, datamodule=p.datamodule, ckpt_path=ckpt_path)
+        finally:
+            stopper.uninstall()
+        if stopper.requested:
+            raise KeyboardInterrupt
         policy_dir = None
         full = full_state_for_policy(trainer)  # every rank takes part under FSDP
         if trainer.is_global_zero:
@@ -506,9 +577,23 @@ def train(cfg: dict[str, Any], *, quiet: bool = False) -> dict[str, Any]:
         name = "result.json" if rank == 0 else f"result.rank{rank}.json"
         (run_dir / name).write_text(json.dumps(result, indent=1))
         return result
-    except BaseException:
-        if fresh and not (run_dir / "checkpoints").exists():
-            shutil.rmtree(run_dir, ignore_errors=True)  # nothing worth keeping was written
+    except BaseException as e:
+        if child:
+            raise
+        step = int(trainer.global_step) if trainer is not None else 0
+        # Lightning turns a Ctrl-C inside fit into sys.exit(1) after its own shutdown
+        lightning_exit = isinstance(e, SystemExit) and trainer is not None and trainer.interrupted
+        requested = stopper is not None and stopper.requested  # a loader worker may die of the same ^C
+        if isinstance(e, KeyboardInterrupt) or lightning_exit or requested:
+            stop = TrainingInterrupted(
+                step,
+                run_dir,
+                resume_command(command, cfg, run_dir),
+                _latest_checkpoint(run_dir / "checkpoints"),
+            )
+            (run_dir / INTERRUPTED_FILE).write_text(str(stop) + "\n")
+            raise stop from None
+        _keep_failed(run_dir, e, step)
         raise
     finally:
         if set_env:
