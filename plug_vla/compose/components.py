@@ -27,9 +27,17 @@ class Selected:
     name: str
     cls: type
     config: Any
+    origin: dict[str, str] | None = None  # the distribution (and version) that registered it
 
     def as_dict(self) -> dict[str, Any]:
-        return {"name": self.name, **to_dict(self.config)}
+        """What a policy directory records: name, provider (``provided_by``), config."""
+        head = {"name": self.name} | ({PROVIDED_BY: dict(self.origin)} if self.origin else {})
+        return head | to_dict(self.config)
+
+
+# the key of a saved component node naming its distribution: loading without it installed says
+# what to install (plug_vla.core.registry.MissingPluginError)
+PROVIDED_BY = "provided_by"
 
 
 def plain(node: Mapping[str, Any] | Any) -> dict[str, Any]:
@@ -49,14 +57,16 @@ def select(kind: str, registry: Registry[Any], node: Mapping[str, Any] | None) -
         raise ConfigError(f"{kind}: missing (choose one with {kind}=<name>; see `plug-vla list {kind}s`)")
     d = plain(node)
     d.pop("fetch", None)  # where ``pretrained`` comes from: read by the training preflight, not the component
+    recorded = d.pop(PROVIDED_BY, None)  # a saved policy's record of the providing distribution
     name = d.pop("name", None)
     if not name:
         raise ConfigError(f"{kind}.name: required (one of: {', '.join(registry.names())})")
-    cls = registry.get(str(name))
+    cls = registry.get(str(name), origin=recorded if isinstance(recorded, Mapping) else None)
     cfg_cls = getattr(cls, "Config", None)
     if cfg_cls is None:
         raise ConfigError(f"{kind} {name!r}: component class {cls.__name__} declares no Config dataclass")
-    return Selected(kind, str(name), cls, bind(cfg_cls, d, where=kind))
+    origin = registry.entry(str(name)).origin()
+    return Selected(kind, str(name), cls, bind(cfg_cls, d, where=kind), origin)
 
 
 def check_signature(sel: Selected, *args_names: str) -> None:

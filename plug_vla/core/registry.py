@@ -10,7 +10,7 @@ from __future__ import annotations
 import difflib
 import os
 import traceback
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any
@@ -32,6 +32,11 @@ class DuplicateComponentError(RegistryError):
 
 class PluginLoadError(RegistryError):
     pass
+
+
+class MissingPluginError(UnknownComponentError):
+    """A saved policy's component whose distribution is not installed (or lacks it): names the
+    distribution and version to install, from what the policy directory recorded."""
 
 
 def strict_mode() -> bool:
@@ -59,6 +64,10 @@ class Entry:
     @property
     def loaded(self) -> bool:
         return self.obj is not None
+
+    def origin(self) -> dict[str, str]:
+        """What a policy directory records of this component's provider (``provided_by``)."""
+        return {"dist": self.dist, "version": self.version}
 
 
 @dataclass
@@ -140,10 +149,17 @@ class Registry[T]:
             )
         return entries[0]
 
-    def get(self, name: str) -> T:
+    def get(self, name: str, origin: Mapping[str, Any] | None = None) -> T:
+        """The component named ``name``. ``origin``: the distribution a saved policy recorded for
+        it (``Entry.origin``); when the name is not registered, the error says what to install."""
         if strict_mode():
             self.check_all()
-        e = self.entry(name)
+        try:
+            e = self.entry(name)
+        except UnknownComponentError as err:
+            if not origin or not origin.get("dist"):
+                raise
+            raise MissingPluginError(missing_plugin_message(self.kind, name, origin, str(err))) from None
         if e.obj is None:
             self._load(e)
         if e.error is not None:
@@ -198,6 +214,32 @@ class Registry[T]:
         for name, entries in self._discover().items():
             if len(entries) > 1:
                 self.entry(name)  # raises the duplicate error
+
+
+def missing_plugin_message(kind: str, name: str, origin: Mapping[str, Any], unknown: str) -> str:
+    """``head 'pooled_mlp' ... install plug-vla-example==0.1.0``: the recorded provider, and whether
+    another version of it is installed (which then lacks the name)."""
+    dist, version = str(origin["dist"]), str(origin.get("version") or "")
+    what = kind[:-1] if kind.endswith("s") else kind
+    if dist.startswith("<"):  # Registry.register at run time: no distribution to install
+        return (
+            f"{what} {name!r} was registered at run time ({dist}) when the policy was saved; register "
+            f"it again (plug_vla.core.registry.{kind.upper()}.register) before loading. {unknown}"
+        )
+    spec = f"{dist}=={version}" if version else dist
+    try:
+        installed = metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        installed = None
+    now = (
+        f"{dist} {installed} is installed but does not register it"
+        if installed
+        else f"{dist} is not installed"
+    )
+    return (
+        f"{what} {name!r} is not registered: the policy's {what} came from {dist} {version} and {now}; "
+        f"install {spec} (pip install '{spec}'). {unknown}"
+    )
 
 
 KINDS = ("backbones", "heads", "embodiments", "sims", "recipes")
