@@ -116,10 +116,21 @@ def _normalized_l1(chunk: Any, target: Any, real: np.ndarray) -> float:
 def cmd_predict(args: argparse.Namespace) -> int:
     episodes = [int(e) for e in args.episodes.split(",")] if args.episodes else None
     out = predict_frames(args.policy_dir, args.dataset, args.repo_id, args.frames, episodes, args.seed)
+    from plug_vla.heads.chunking import ChunkExecution
+
+    chunking = ChunkExecution.from_cli(args.chunking)
+    if chunking is not None:  # one episode replayed through replan / ensembling / RTC
+        from plug_vla.evaluation.chunk_replay import replay_episode
+
+        out["replay"] = replay_episode(
+            args.policy_dir, args.dataset, chunking, args.repo_id, episodes[0] if episodes else 0, args.seed
+        )
     text = json.dumps(out, indent=1)
     if args.out:
         Path(args.out).write_text(text)
     summary = {k: v for k, v in out.items() if k != "first_chunk"}
+    if "replay" in summary:
+        summary["replay"] = {k: v for k, v in summary["replay"].items() if k not in ("executed", "recorded")}
     print(json.dumps(summary, indent=1))
     return 0
 
@@ -137,4 +148,16 @@ def add_parser(sub: Any) -> None:
     s.add_argument("--episodes", default=None, help="comma-separated episode indices (default: all)")
     s.add_argument("--seed", type=int, default=0, help="torch seed for sampling heads (flow, GR00T)")
     s.add_argument("--out", default=None, help="write the full result (chunks included) as JSON here")
+    from plug_vla.heads.chunking import CLI_HELP
+
+    s.add_argument(
+        "--chunking",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=CLI_HELP
+        + ". With it, predict also replays every frame of the first --episodes episode (default "
+        "0) in order through that chunk execution and reports `replay`: executed vs recorded actions, their "
+        "L1 and jerk (plug_vla/evaluation/chunk_replay.py)",
+    )
     s.set_defaults(fn=cmd_predict)
