@@ -49,7 +49,7 @@ FAST = [
 def test_strategy_groups_build_lightning_strategies(group: str, cls: str, expect: dict) -> None:
     cfg = resolve(compose_recipe("demo/pick", [f"trainer={group}"]))
     strategy = make_strategy(cfg["trainer"]["strategy"])
-    assert type(strategy).__name__ == cls
+    assert cls in [c.__name__ for c in type(strategy).__mro__]
     for attr, value in expect.items():
         assert getattr(strategy, attr) == value
     if group == "h100x8":  # FSDP's ZeRO-2 (StarVLA launches DeepSpeed ZeRO-2) on 8 devices

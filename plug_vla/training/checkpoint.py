@@ -7,14 +7,24 @@ and a sha256 ``manifest.json``. It is written into a temporary sibling, fsynced 
 (``plug_vla.core.io.atomic_dir``); only then does ``checkpoints/latest`` move to it. A crash anywhere
 leaves ``latest`` naming a complete, verified checkpoint; ``find_resume`` ignores and reports
 everything else.
+
+Strategies that write their own directory of shards (FSDP with ``state_dict_type: sharded``,
+DeepSpeed; ``writes_shards``) get the same promises: every rank writes its shards into one
+temporary directory, the ranks hash the files between them, and rank 0 writes a manifest over every
+shard (the commit marker, written last), fsyncs and renames the directory into place. A missing or
+altered shard then fails verification like any other file, and resume, fallback and pruning treat
+sharded and single-file checkpoints alike.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import random
 import re
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,11 +37,14 @@ from lightning.pytorch.callbacks import Checkpoint
 from safetensors.torch import load_file, save_file
 
 from plug_vla.core.io import (
+    MANIFEST,
     TMP_PREFIX,
     IntegrityError,
     atomic_dir,
     atomic_write_text,
     fault_point,
+    fsync_tree,
+    sha256_file,
     verify_manifest,
 )
 
@@ -90,17 +103,27 @@ def restore_rng(state: dict[str, Any]) -> None:
 
 
 # -- the directory format --------------------------------------------------------------------------
+def writes_shards(strategy: Any) -> bool:
+    """Whether every rank writes its own part of a checkpoint directory (DeepSpeed, FSDP with
+    sharded state dicts, Lightning's ModelParallelStrategy) instead of handing one full state dict
+    to the checkpoint I/O."""
+    name = strategy if isinstance(strategy, str) else type(strategy).__name__.lower()
+    if "deepspeed" in str(name):
+        return True
+    return (
+        getattr(strategy, "_state_dict_type", "full") == "sharded"
+        or getattr(strategy, "_save_distributed_checkpoint", False) is True
+    )
+
+
 class DirCheckpointIO(CheckpointIO):
     """Lightning's checkpoint I/O, writing and reading checkpoint directories (see module doc)."""
 
     @staticmethod
     def fits(strategy: Any) -> bool:
-        """Strategies that hand one full state dict to the checkpoint I/O. DeepSpeed and FSDP with
-        sharded state dicts write their own (per-rank) directories; those keep Lightning's format."""
-        name = strategy if isinstance(strategy, str) else type(strategy).__name__.lower()
-        if "deepspeed" in str(name):
-            return False
-        return getattr(strategy, "_state_dict_type", "full") != "sharded"
+        """Strategies that hand one full state dict to the checkpoint I/O. Sharded ones write their
+        own format; ``AtomicCheckpoint`` commits and manifests those directories itself."""
+        return not writes_shards(strategy)
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any = None) -> None:
         path = Path(path)
@@ -132,11 +155,25 @@ def load_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict[str, An
     path = Path(path)
     if path.is_file():  # a plain Lightning .ckpt from elsewhere: still never unpickle arbitrary objects
         return torch.load(path, map_location=map_location, weights_only=True)
-    verify_manifest(path)
+    manifest = verify_manifest(path)
+    if manifest.get("kind") == "sharded":
+        raise IntegrityError(
+            f"{path}: a sharded checkpoint ({manifest.get('strategy')}, {manifest.get('world_size')} ranks); "
+            "only its strategy reads it: resume it with run.resume (same strategy)"
+        )
     ckpt = torch.load(path / STATE, map_location=map_location or "cpu", weights_only=True)
     dev = str(map_location) if isinstance(map_location, (str, torch.device)) else "cpu"
     ckpt["state_dict"] = load_file(str(path / WEIGHTS), device=dev)
     return ckpt
+
+
+def verify_resume(path: str | Path) -> str:
+    """A checkpoint directory named by ``run.resume`` is verified before anything reads it (a
+    sharded one is read by its strategy, which checks nothing: a flipped byte would load)."""
+    p = Path(path)
+    if p.is_dir():
+        verify_manifest(p)
+    return str(path)
 
 
 def step_of(path: Path) -> int | None:
@@ -292,7 +329,10 @@ class AtomicCheckpoint(Checkpoint):
         self._rng = self._gather_rng(trainer)
         path = self.dirpath / f"step{step:07d}"
         try:
-            trainer.save_checkpoint(path, weights_only=False)
+            if writes_shards(trainer.strategy):
+                save_sharded(trainer, path)
+            else:
+                trainer.save_checkpoint(path, weights_only=False)
         finally:
             self._rng = None
         if trainer.is_global_zero:
@@ -320,3 +360,74 @@ class AtomicCheckpoint(Checkpoint):
         for d in complete:
             if d not in keep:
                 shutil.rmtree(d, ignore_errors=True)
+
+
+# -- sharded checkpoints ---------------------------------------------------------------------------
+def _all_gather(obj: Any, world: int) -> list[Any]:
+    if world <= 1 or not torch.distributed.is_initialized():
+        return [obj]
+    out: list[Any] = [None] * world
+    torch.distributed.all_gather_object(out, obj)
+    return out
+
+
+def save_sharded(trainer: L.Trainer, final: Path) -> None:
+    """Every rank's shards into one temporary directory, then a manifest over all of them, then the
+    rename (module doc). A collective: every rank calls it. Fault points, in order: ``after_shards``
+    (every rank: shards written, nothing hashed), then rank 0's ``after_write`` (manifest written),
+    ``after_fsync``, ``before_rename``, ``after_rename``."""
+    strategy = trainer.strategy
+    rank, world = trainer.global_rank, trainer.world_size
+    name = f"{TMP_PREFIX}{final.name}-{os.getpid()}-{time.monotonic_ns()}" if rank == 0 else None
+    tmp = final.parent / str(strategy.broadcast(name))
+    if rank == 0:
+        tmp.mkdir(parents=True)
+    strategy.barrier("plug_vla.checkpoint.shards_dir")
+    try:
+        trainer.save_checkpoint(tmp, weights_only=False)  # every rank writes; ends at a barrier
+        fault_point("after_shards")
+        files = strategy.broadcast(
+            sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()) if rank == 0 else None
+        )
+        mine = {}
+        for rel in files[rank::world]:  # the ranks hash the shards between them
+            p = tmp / rel
+            with open(p, "rb") as f:
+                os.fsync(f.fileno())
+            mine[rel] = {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+        parts = _all_gather(mine, world)
+        if rank == 0:
+            listed = {k: v for part in parts for k, v in part.items()}
+            missing = sorted(set(files) - set(listed))
+            if missing:
+                raise IntegrityError(f"{tmp}: shards not hashed by any rank: {missing[:5]}")
+            manifest = {
+                "format": "plug_vla/1",
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                "kind": "sharded",
+                "strategy": type(strategy).__name__,
+                "world_size": world,
+                "files": dict(sorted(listed.items())),
+            }
+            (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1))
+            fault_point("after_write")
+            fsync_tree(tmp)
+            fault_point("after_fsync")
+            fault_point("before_rename")
+            old = None
+            if final.exists():  # an uncommitted directory of this step (a crash before `latest` moved)
+                old = final.parent / f"{TMP_PREFIX}old-{final.name}-{os.getpid()}-{time.monotonic_ns()}"
+                os.replace(final, old)
+            os.replace(tmp, final)
+            fault_point("after_rename")
+            fd = os.open(final.parent, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        if rank == 0:
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise

@@ -6,4 +6,4 @@ gradient_clip_val: 1.0
 log_every_n_steps: 10
 strategy:
   name: ddp
-  find_unused_parameters: false
+  find_unused_parameters: auto  # on only if a probe step finds parameters without a gradient
