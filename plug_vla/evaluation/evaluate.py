@@ -49,8 +49,10 @@ class EpisodeRecord:
     suite: str | None = None  # the sim's task suite (LIBERO), for per-suite tables
     subtask_steps: dict[str, int] = field(default_factory=dict)  # first step each subtask held
     # why the episode stopped: "success", "wrong_object" (the sim ended it: another object lifted),
-    # "timeout" (the sim's own step cap), "env_done" (the sim ended it, no reason given) or
-    # "step_cap" (the runner's max_steps ran out first)
+    # "timeout" (the sim's own step cap), "env_done" (the sim ended it, no reason given),
+    # "step_cap" (the runner's max_steps ran out first), "invalid_chunk" (the policy predicted a chunk
+    # holding NaN / Inf: stopped before any of it was sent) or "safety_stop" (an actor's action was not
+    # finite: the runner refused to send it and stopped the robot)
     ended: str = ""
     chunks: int = 0  # chunks the policy predicted in this episode
     invalid_chunks: int = (
@@ -83,6 +85,7 @@ def write_mp4(frames: Sequence[np.ndarray], path: Path, fps: float) -> Path:
 
 class Actor:
     name = "actor"
+    stop: str | None = None  # set by an actor that must not go on: the episode ends with this reason
 
     def reset(self, env: SimEnv) -> None:
         pass
@@ -166,6 +169,7 @@ class PolicyActor(Actor):
     def reset(self, env: SimEnv) -> None:
         self.executor.reset()
         self.chunks = self.invalid_chunks = 0
+        self.stop = None
         reset_head = getattr(self.policy.head, "reset", None)
         if callable(reset_head):  # a FAST head's held fallback action belongs to one episode
             reset_head()
@@ -182,7 +186,7 @@ class PolicyActor(Actor):
         self.chunks += 1
         if not self.in_process:  # a RemotePolicy: raw actions only
             raw = self.policy.predict_action(seen, self.told)
-            return torch.as_tensor(np.asarray(raw, dtype=np.float32))[None]
+            return self._checked(torch.as_tensor(np.asarray(raw, dtype=np.float32))[None], None)
         emb = self.policy.embodiment
         state_raw = {k.key: np.asarray(seen[k.key])[None] for k in emb.state_keys() if k.key in seen}
         kw: dict[str, Any] = {}
@@ -194,9 +198,20 @@ class PolicyActor(Actor):
         chunk = self.policy.predict_chunk(emb.encode_env(seen, self.told), **kw)
         if was_training:
             self.policy.train()
-        if chunk.valid is not None:
-            self.invalid_chunks += int((~chunk.valid.bool()).sum())
-        return torch.as_tensor(emb.decode(chunk, state_raw), dtype=torch.float32)
+        return self._checked(torch.as_tensor(emb.decode(chunk, state_raw), dtype=torch.float32), chunk.valid)
+
+    def _checked(self, raw: Any, valid: Any) -> Any:
+        """Count the chunks the head flagged invalid (a FAST fallback) or that hold NaN / Inf (each
+        once); a non-finite chunk also stops the episode (``invalid_chunk``): none of it is sent."""
+        import torch
+
+        bad = ~torch.isfinite(raw).flatten(1).all(1)
+        if bool(bad.any()):
+            self.stop = "invalid_chunk"
+        if valid is not None:
+            bad = bad | ~valid.bool().cpu()
+        self.invalid_chunks += int(bad.sum())
+        return raw
 
     def _to_model(self, raw: Any, state_raw: dict[str, np.ndarray]) -> Any:
         """Raw actions (1, H, raw_dim) in decode's layout -> the head's normalized model space."""
@@ -263,8 +278,12 @@ def run_episode(
     reached: dict[str, bool] = {name: False for name in env.task.subtasks}
     first: dict[str, int] = {}
     env_interventions = 0
+    stopped: str | None = None
     for steps in range(1, limit + 1):
         action = actor.act(env, obs)
+        if actor.stop or not np.isfinite(action).all():  # never send NaN / Inf: stop the robot instead
+            stopped, steps = actor.stop or "safety_stop", steps - 1
+            break
         obs, info = env.step(action)
         if video_path is not None:
             frames.append(env.render())
@@ -295,7 +314,7 @@ def run_episode(
         init_state=int(episode) if isinstance(episode, int) and episode >= 0 else None,
         suite=getattr(env, "suite_name", None),
         subtask_steps=first,
-        ended=end_reason(success, info),
+        ended=end_reason(success, info, stopped),
         chunks=int(getattr(actor, "chunks", 0)),
         invalid_chunks=int(getattr(actor, "invalid_chunks", 0)),
     )
@@ -305,10 +324,13 @@ def run_episode(
     return rec
 
 
-def end_reason(success: bool, info: StepInfo | None) -> str:
-    """Why an episode stopped, from its last ``StepInfo`` (see ``EpisodeRecord.ended``)."""
+def end_reason(success: bool, info: StepInfo | None, stopped: str | None = None) -> str:
+    """Why an episode stopped, from its last ``StepInfo`` or the runner's own stop (see
+    ``EpisodeRecord.ended``)."""
     if success:
         return "success"
+    if stopped:
+        return stopped
     if info is None or not info.done:
         return "step_cap"
     if info.extra.get("wrong_object"):
