@@ -77,14 +77,17 @@ fi
 [ -x "$VENV/bin/python" ] || { log "creating venv with $PY"; "$PY" -m venv "$VENV"; }
 
 stamp="$VENV/.plug_vla_stamp"
-want=$(cat pyproject.toml plugins/*/pyproject.toml 2>/dev/null | sha256sum | cut -c1-16)
+want=$(cat pyproject.toml plugins/*/pyproject.toml scripts/constraints.txt 2>/dev/null | sha256sum | cut -c1-16)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-  log "pip install (one command; a cold cache takes a few minutes)"
-  "$VENV/bin/python" -m pip install -q --upgrade pip
-  "$VENV/bin/python" -m pip install -q -e ".[sims,dev]"
+  # uv installs the ~9 GB of packages (torch, lerobot, the simulators) in parallel and links them from its
+  # cache: about 2 minutes on 2 cores once the cache is warm, where one pip command took 9-12. The
+  # versions are pinned by scripts/constraints.txt (the set the suite passes with).
+  log "uv pip install (one command, pinned by scripts/constraints.txt; a cold cache downloads ~4 GB)"
+  "$VENV/bin/python" -m pip install -q "uv==0.13.15"
+  "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" -c scripts/constraints.txt pip -e ".[sims,dev]"
   # lerobot's plugin discovery finds these by distribution name (lerobot-rollout --policy.type=plug_vla,
   # --robot.type=plug_vla_sim); their dependencies are the ones just installed
-  "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation \
+  "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" --no-deps --no-build-isolation \
     -e plugins/lerobot_policy_plug_vla -e plugins/lerobot_robot_plug_vla_sim
   echo "$want" > "$stamp"
 fi
@@ -100,7 +103,7 @@ rm -rf ./*.egg-info plugins/*/*.egg-info
 # when it is missing.
 OPENPI_VENV=$ROOT/.cache/openpi-client-venv
 OPENPI_REQ="openpi-client==0.1.2 typing_extensions"  # keep in step with tests/serve/conftest.py
-if [ "$(tr '\n' ' ' < "$OPENPI_VENV/.plug_vla_ready" 2>/dev/null | sed 's/ *$//')" != "$OPENPI_REQ" ]; then
+if [ "$(tr '\n' ' ' 2>/dev/null < "$OPENPI_VENV/.plug_vla_ready" | sed 's/ *$//')" != "$OPENPI_REQ" ]; then
   OPY=""
   for cand in "${PLUG_VLA_OPENPI_PYTHON:-}" python3.12 python3.11 "$PY" \
       $(ls -d "$(pyenv root 2>/dev/null || echo /nonexistent)"/versions/3.1[12]*/bin/python 2>/dev/null) python3; do

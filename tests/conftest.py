@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -16,6 +18,11 @@ PLUGINS = REPO / "plugins"
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "offline")
+# Under pytest-xdist each worker (and the CLI subprocesses it starts) gets its share of the cores, so
+# two workers on two cores do not oversubscribe each other's torch thread pools.
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT") or 1)
+if _WORKERS > 1:
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // _WORKERS)))
 
 
 # -- no silent skips in CI ---------------------------------------------------------------------------
@@ -63,6 +70,29 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):  
             f"missing: {reason} (scripts/setup.sh installs it; see "
             f"docs/TESTING.md, 'No silent skips')"
         )
+
+
+# -- scheduling under pytest-xdist ------------------------------------------------------------------
+# The suite runs as ``pytest -n 2`` with ``--dist loadfile`` (pyproject.toml): a file's tests, and so
+# its module fixtures, stay on one worker. The files that take minutes go first, longest first, so
+# that neither worker is left finishing one of them alone at the end; the rest keep their order.
+SLOW_FIRST = (
+    "tests/serve/test_trained_parity.py",  # the demo recipe trained once (1500 steps), then 12 x 4 episodes
+    "tests/interop/test_lerobot_rollout.py",
+    "tests/interop/test_lerobot_baseline.py",
+    "tests/test_recipes.py",
+    "tests/sims/test_libero_protocol.py",
+    "tests/test_wheel.py",
+    "tests/test_faults.py",
+    "tests/backbones/test_vlm_heads.py",
+    "tests/heads/test_head_fast.py",
+    "tests/test_distributed.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {f: i for i, f in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda it: rank.get(it.nodeid.split("::", 1)[0], len(rank)))
 
 
 def pip_install_target(target: Path, *projects: Path) -> Path:
@@ -153,14 +183,27 @@ DEMO_TEST_EPISODES = 300  # the demo's recording: 150 scenes x both instructions
 DEMO_TEST_STEPS = 1500  # the recipe's own budget
 
 
-def _cache_dir(tmp_path_factory: pytest.TempPathFactory, name: str) -> Path:
-    """PLUG_VLA_TEST_CACHE=<dir> reuses fixtures across local runs (never set in CI)."""
+def _shared_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Where the session's expensive fixtures live: one folder for every pytest-xdist worker of the
+    run (the workers' common base temp), or ``PLUG_VLA_TEST_CACHE=<dir>`` to reuse them across local
+    runs (never set in CI)."""
     root = os.environ.get("PLUG_VLA_TEST_CACHE")
     if root:
-        p = Path(root) / name
-        p.parent.mkdir(parents=True, exist_ok=True)
-        return p
-    return tmp_path_factory.mktemp(name) / "d"
+        return Path(root)
+    base = tmp_path_factory.getbasetemp()
+    return (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "shared"
+
+
+@contextlib.contextmanager
+def shared_dir(tmp_path_factory: pytest.TempPathFactory, name: str) -> Iterator[Path]:
+    """A fixture folder built once per run: the first worker to ask builds it under a file lock, the
+    others wait and reuse it (each builder checks its own completion marker)."""
+    from filelock import FileLock
+
+    p = _shared_root(tmp_path_factory) / name
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(p) + ".lock"):
+        yield p
 
 
 def _record(root: Path, episodes: int, seed0: int = 0, paired: bool = False) -> Path:
@@ -190,47 +233,50 @@ def _record(root: Path, episodes: int, seed0: int = 0, paired: bool = False) -> 
 @pytest.fixture(scope="session")
 def tiny_demo_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A few expert episodes of the MuJoCo demo task, written by lerobot's writer."""
-    return _record(_cache_dir(tmp_path_factory, "tiny_demo_dataset"), episodes=8)  # ~85 frames
+    with shared_dir(tmp_path_factory, "tiny_demo_dataset") as root:
+        return _record(root, episodes=8)  # ~85 frames
 
 
 @pytest.fixture(scope="session")
 def demo_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _record(_cache_dir(tmp_path_factory, "demo_dataset"), episodes=DEMO_TEST_EPISODES, paired=True)
+    with shared_dir(tmp_path_factory, "demo_dataset") as root:
+        return _record(root, episodes=DEMO_TEST_EPISODES, paired=True)
 
 
 @pytest.fixture(scope="session")
 def demo_policy_dir(tmp_path_factory: pytest.TempPathFactory, demo_dataset: Path) -> Path:
     """The demo recipe trained once per session through the real CLI; returns its policy directory."""
-    run = _cache_dir(tmp_path_factory, "demo_run")
-    policy = run / "policy"
-    if not (policy / "manifest.json").exists():
-        r = run_cli(
-            "train",
-            "demo/pick",
-            f"++data.datasets=[{{root: '{demo_dataset}', repo_id: local/demo_pick}}]",
-            f"++run.dir='{run}'",
-            f"trainer.max_steps={DEMO_TEST_STEPS}",
-            "trainer.enable_progress_bar=false",
-            timeout=1800,
-        )
-        assert r.returncode == 0, r.stderr[-4000:]
+    with shared_dir(tmp_path_factory, "demo_run") as run:
+        policy = run / "policy"
+        if not (policy / "manifest.json").exists():
+            r = run_cli(
+                "train",
+                "demo/pick",
+                f"++data.datasets=[{{root: '{demo_dataset}', repo_id: local/demo_pick}}]",
+                f"++run.dir='{run}'",
+                f"trainer.max_steps={DEMO_TEST_STEPS}",
+                "trainer.enable_progress_bar=false",
+                timeout=1800,
+            )
+            assert r.returncode == 0, r.stderr[-4000:]
     return policy
 
 
 @pytest.fixture(scope="session")
 def tiny_policy_dir(tmp_path_factory: pytest.TempPathFactory, tiny_demo_dataset: Path) -> Path:
     """A 2-step policy (tiny backbone) through the real CLI: for plumbing tests, not for success."""
-    run = tmp_path_factory.mktemp("tiny_run") / "run"
-    r = run_cli(
-        "train",
-        "demo/pick",
-        f"++data.datasets=[{{root: '{tiny_demo_dataset}', repo_id: local/demo_pick}}]",
-        f"++run.dir='{run}'",
-        "trainer.max_steps=2",
-        "backbone.preset=tiny",
-        "trainer.enable_progress_bar=false",
-    )
-    assert r.returncode == 0, r.stderr[-4000:]
+    with shared_dir(tmp_path_factory, "tiny_run") as run:
+        if not (run / "policy" / "manifest.json").exists():
+            r = run_cli(
+                "train",
+                "demo/pick",
+                f"++data.datasets=[{{root: '{tiny_demo_dataset}', repo_id: local/demo_pick}}]",
+                f"++run.dir='{run}'",
+                "trainer.max_steps=2",
+                "backbone.preset=tiny",
+                "trainer.enable_progress_bar=false",
+            )
+            assert r.returncode == 0, r.stderr[-4000:]
     return run / "policy"
 
 
@@ -244,17 +290,17 @@ def libero_expert_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from plug_vla.data.record import record_dataset
     from plug_vla.sims.libero import LiberoEnv, LiberoEnvConfig
 
-    root = _cache_dir(tmp_path_factory, "libero_expert_dataset")
-    if not (root / "meta" / "info.json").exists():
-        env = partial(LiberoEnv, LiberoEnvConfig(suite="libero_goal", task_ids=[8], image_size=32))
-        record_dataset(
-            env,
-            root=root,
-            repo_id="local/libero_goal_expert",
-            episodes=1,
-            seeds=range(0, 5),
-            tasks=[8],
-            progress=False,
-            overwrite=True,
-        )
+    with shared_dir(tmp_path_factory, "libero_expert_dataset") as root:
+        if not (root / "meta" / "info.json").exists():
+            env = partial(LiberoEnv, LiberoEnvConfig(suite="libero_goal", task_ids=[8], image_size=32))
+            record_dataset(
+                env,
+                root=root,
+                repo_id="local/libero_goal_expert",
+                episodes=1,
+                seeds=range(0, 5),
+                tasks=[8],
+                progress=False,
+                overwrite=True,
+            )
     return root

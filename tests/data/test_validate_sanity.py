@@ -14,7 +14,7 @@ import pytest
 
 from plug_vla.data.sanity import estimate_lag, fit_action, instruction_issue
 from plug_vla.data.validate import Problem, validate
-from tests.conftest import _cache_dir, run_cli
+from tests.conftest import run_cli, shared_dir
 
 from . import scenes
 
@@ -28,11 +28,11 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], Path]:
 
     def get(defect: str) -> Path:
         if defect not in cache:
-            root = _cache_dir(tmp_path_factory, f"scene_v1_{defect}")
-            if not (root / "meta" / "info.json").is_file():
-                if root.exists():
-                    shutil.rmtree(root)
-                scenes.write_scene(root, defect)
+            with shared_dir(tmp_path_factory, f"scene_v1_{defect}") as root:
+                if not (root / "meta" / "info.json").is_file():
+                    if root.exists():
+                        shutil.rmtree(root)
+                    scenes.write_scene(root, defect)
             cache[defect] = root
         return cache[defect]
 

@@ -8,16 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import _cache_dir
+from tests.conftest import shared_dir
 
 from . import scenes
 
 
 @pytest.fixture(scope="module")
 def clean_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = _cache_dir(tmp_path_factory, "scene_v1_clean")
-    if not (root / "meta" / "info.json").is_file():
-        scenes.write_scene(root, "clean")
+    with shared_dir(tmp_path_factory, "scene_v1_clean") as root:
+        if not (root / "meta" / "info.json").is_file():
+            scenes.write_scene(root, "clean")
     return root
 
 
