@@ -347,6 +347,90 @@ def make_sim(node: dict[str, Any]) -> SimEnv:
     return cls(bind(cls.Config, node, where="sim"))
 
 
+def sim_suites(node: dict[str, Any]) -> list[dict[str, Any]]:
+    """One sim config per suite of ``sim.suite`` (a list, or a group such as LIBERO's ``libero_all``).
+
+    Only sims whose class offers ``expand_suites`` take several; the others get their node back."""
+    expand = getattr(SIMS.get(node["name"]), "expand_suites", None)
+    if expand is None or node.get("suite") is None:
+        return [dict(node)]
+    return [{**node, "suite": suite} for suite in expand(node["suite"])]
+
+
+def checkpoint_label(path: str | Path | None) -> str:
+    """The name a policy's results are filed under (``<out>/<suite>/<label>/``): a policy directory's
+    or checkpoint's own name (``policy``, ``step0010000``), a weights file's stem, lerobot's
+    ``checkpoints/<step>/pretrained_model`` its step."""
+    if path is None or not str(path).strip():
+        return "no_policy"
+    p = Path(str(path).rstrip("/"))
+    if p.suffix in (".ckpt", ".safetensors", ".pt", ".pth"):
+        return p.stem
+    if p.name == "pretrained_model" and p.parent.name:
+        return p.parent.name
+    return p.name or "policy"
+
+
+def default_out_dir(policy_path: str | Path | None, sim: str) -> Path:
+    """``<run>/eval/<sim>`` for a run's policy or checkpoint, ``outputs/eval/<sim>`` without one."""
+    if policy_path is None:
+        return Path("outputs") / "eval" / sim
+    p = Path(str(policy_path).rstrip("/"))
+    if p.name == "pretrained_model":  # lerobot: <run>/checkpoints/<step>/pretrained_model
+        p = p.parent
+    run = p.parent.parent if p.parent.name == "checkpoints" else p.parent
+    return run / "eval" / sim
+
+
+def results_dir(out: Path, suite: str | None, label: str) -> Path:
+    """Where one command's records go: ``<out>/<suite>/<label>`` for suite sims (LIBERO), so a second
+    suite or checkpoint never overwrites the first; ``<out>`` itself for sims without suites."""
+    return out / suite / label if suite else out
+
+
+def eval_episodes(given: Any, recipe_eval: dict[str, Any], sim: str) -> tuple[int, str]:
+    """Episodes (per task where the sim has official episodes) and where the number came from:
+    ``episodes=``, else the recipe's ``eval.episodes``, else the sim's protocol (LIBERO: 50), else 10."""
+    if given is not None:
+        return int(given), "episodes="
+    if recipe_eval.get("episodes"):
+        return int(recipe_eval["episodes"]), "the recipe's eval.episodes"
+    default = getattr(SIMS.get(sim), "default_episodes", None)
+    if default:
+        return int(default), f"the {sim} protocol"
+    return 10, "the default"
+
+
+def plan_jobs(
+    tasks: Sequence[int],
+    actors: Sequence[str],
+    episodes: int,
+    out: Path,
+    *,
+    per_task: bool,
+    seed0: int = 1_000_000,
+    only_task: int | None = None,
+    n_video: int = 0,
+) -> list[Job]:
+    """The episodes of one evaluation. ``per_task`` (LIBERO's protocol): ``episodes`` official episodes
+    of every task, episode ``i`` from init state ``i``, task-major (one env build per task); otherwise
+    ``episodes`` per actor, cycling through the tasks. The first ``n_video`` get an mp4 under ``out``."""
+    jobs = []
+    if per_task:
+        for task in [int(only_task)] if only_task is not None else tasks:
+            for actor in actors:
+                for i in range(episodes):
+                    vid = str(out / f"{actor}_task{task}_ep{i:03d}.mp4") if i < n_video else None
+                    jobs.append(Job(seed=seed0 + i, task=task, actor=actor, video=vid, init_state=i))
+        return jobs
+    for actor in actors:
+        for i in range(episodes):
+            task = int(only_task) if only_task is not None else tasks[i % len(tasks)]
+            vid = str(out / f"{actor}_ep{i:03d}.mp4") if i < n_video else None
+            jobs.append(Job(seed=seed0 + i, task=task, actor=actor, video=vid))
+    return jobs
+
+
 @dataclass
 class Job:
     seed: int
@@ -546,8 +630,14 @@ def suite_table(records: Iterable[EpisodeRecord]) -> dict[str, dict[str, dict[st
     return table
 
 
+def suite_mean(suites: dict[str, dict[str, Any]]) -> float:
+    """The mean of the suites' success rates (LIBERO papers' "average" column: each suite weighs the same)."""
+    return float(np.mean([row["success"] for row in suites.values()])) if suites else 0.0
+
+
 def format_suite_table(table: dict[str, dict[str, dict[str, Any]]]) -> str:
-    """Per-actor, per-suite and per-task success rows (``plug-vla eval`` prints this)."""
+    """Per-actor, per-suite and per-task success rows (``plug-vla eval`` prints this); with several
+    suites, a ``mean`` row per actor averages the suite rates."""
     lines = [f"{'actor / suite / task':<60} {'episodes':>8} {'success':>8}"]
     for actor, suites in table.items():
         lines.append(actor)
@@ -556,6 +646,10 @@ def format_suite_table(table: dict[str, dict[str, dict[str, Any]]]) -> str:
             for task, t in row["tasks"].items():
                 label = f"[{task}] {t['instruction']}"
                 lines.append(f"    {label[:56]:<56} {t['n']:>8} {100 * t['success']:>7.1f}%")
+        if len(suites) > 1:
+            n = sum(row["n"] for row in suites.values())
+            label = f"mean of {len(suites)} suites"
+            lines.append(f"  {label:<58} {n:>8} {100 * suite_mean(suites):>7.1f}%")
     return "\n".join(lines)
 
 

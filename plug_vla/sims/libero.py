@@ -28,6 +28,11 @@ post-processing belongs to the data's convention (``libero_franka``'s ``gripper_
 ``1 - 2 * (g > 0.5)`` for its 1 open / 0 close data), applied by evaluation through the embodiment.
 A policy directory carries the protocol in its recipe's ``sim`` section (``sim: {name: libero,
 protocol: starvla}``), which ``plug-vla eval <dir> sim=libero`` merges under the command line's keys.
+
+One env runs one suite. ``plug-vla eval`` takes several (``sim.suite=[libero_goal,libero_spatial]``,
+or ``libero_all`` for the four of :data:`SUITE_GROUPS`) through :func:`expand_suites`, one env and
+one results folder per suite, and runs :data:`PROTOCOL_EPISODES` episodes per task unless told
+otherwise (``episodes=``, the recipe's ``eval.episodes``).
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -53,6 +59,13 @@ SUITE_MAX_STEPS: dict[str, int] = {
     "libero_10": 520,
     "libero_90": 400,
 }
+# suite groups `plug-vla eval` expands (sim.suite=libero_all): the four suites LIBERO papers average
+# (libero_90 is a pre-training suite, reported apart)
+SUITE_GROUPS: dict[str, tuple[str, ...]] = {
+    "libero_all": ("libero_spatial", "libero_object", "libero_goal", "libero_10"),
+}
+# episodes per task of the anchors' protocol (50 official init states per task)
+PROTOCOL_EPISODES = 50
 NOOP: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 IMAGE_KEY = "observation.images.image"
 WRIST_KEY = "observation.images.wrist_image"
@@ -102,6 +115,23 @@ def pil_resize(img: np.ndarray, size: int) -> np.ndarray:
     if img.shape[0] == size and img.shape[1] == size:
         return img
     return np.asarray(Image.fromarray(np.ascontiguousarray(img)).resize((size, size), Image.BILINEAR))
+
+
+def expand_suites(value: str | Sequence[str]) -> list[str]:
+    """``sim.suite`` as a list of suites: one name, a list (``[libero_goal,libero_spatial]``), a
+    comma-separated string, or a group (``libero_all``: :data:`SUITE_GROUPS`); duplicates dropped."""
+    names = value.split(",") if isinstance(value, str) else [str(v) for v in value]
+    out: list[str] = []
+    for name in (n.strip() for n in names):
+        for suite in SUITE_GROUPS.get(name, (name,)):
+            if suite not in SUITE_MAX_STEPS:
+                known = sorted(SUITE_MAX_STEPS) + sorted(SUITE_GROUPS)
+                raise ConfigError(f"sim.suite: {name!r} is not a LIBERO suite or group ({', '.join(known)})")
+            if suite not in out:
+                out.append(suite)
+    if not out:
+        raise ConfigError("sim.suite: no suite given")
+    return out
 
 
 def ensure_libero_config() -> Path:
@@ -188,10 +218,18 @@ class LiberoEnv(SimEnv):
     # The zero-action baseline sends LIBERO's no-op: zero motion, gripper open.
     zero_action_fill: ClassVar[dict[int, float]] = {6: -1.0}
     episodes_per_task: ClassVar[bool] = True  # evaluation runs N official episodes of every task
+    default_episodes: ClassVar[int] = PROTOCOL_EPISODES  # plug-vla eval's N without episodes= or a recipe's
+    # plug-vla eval runs one env per suite of sim.suite=[...] / libero_all (evaluate.sim_suites)
+    expand_suites = staticmethod(expand_suites)
 
     def __init__(self, config: LiberoEnvConfig | None = None) -> None:
         config = config or LiberoEnvConfig()
         super().__init__(config)
+        if config.suite in SUITE_GROUPS or "," in config.suite:
+            raise ConfigError(
+                f"sim.suite: {config.suite!r} names several suites; one LiberoEnv runs one suite "
+                "(plug-vla eval runs each of them in turn)"
+            )
         if config.suite not in SUITE_MAX_STEPS:
             raise ConfigError(f"sim.suite: {config.suite!r} is not one of {sorted(SUITE_MAX_STEPS)}")
         if config.protocol not in PROTOCOLS:

@@ -151,13 +151,54 @@ def test_cli_eval_prints_the_per_task_table(tmp_path: Path) -> None:
     lines = r.stdout.splitlines()
     rows = [ln.split() for ln in lines if ln.strip().startswith(f"[{PLATE}] put the bowl on the plate")]
     assert [row[-2:] for row in rows] == [["1", "100.0%"], ["1", "0.0%"]], r.stdout  # expert, then zero
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    where = tmp_path / "libero_goal" / "no_policy"  # <out>/<suite>/<checkpoint>
+    summary = json.loads((where / "summary.json").read_text())
     assert summary["suites"]["expert"]["libero_goal"]["tasks"][str(PLATE)]["success"] == 1.0
     assert summary["suites"]["zero"]["libero_goal"]["success"] == 0.0
-    recs = [json.loads(p.read_text()) for p in sorted((tmp_path / "episodes").glob("*.json"))]
+    recs = [json.loads(p.read_text()) for p in sorted((where / "episodes").glob("*.json"))]
     assert {(d["actor"], d["init_state"], d["suite"]) for d in recs} == {
         ("expert", 0, "libero_goal"),
         ("zero", 0, "libero_goal"),
     }
     zero = next(d for d in recs if d["actor"] == "zero")
     assert zero["steps"] == 300 and not zero["success"]  # libero_goal's cap, after the settle steps
+
+
+def test_cli_eval_runs_several_suites_each_into_its_own_folder(tmp_path: Path, capsys) -> None:
+    """``plug-vla eval <policy> sim=libero sim.suite=[libero_goal,libero_spatial]``: one task each, the
+    recipe's eval.episodes (1) per task, results under ``<out>/<suite>/<checkpoint>/``, the mean printed."""
+    import torch
+
+    from plug_vla.cli.main import main
+    from plug_vla.compose.build import build_policy
+    from tests.serve.conftest import synthetic_stats
+
+    torch.manual_seed(0)
+    recipe = {
+        "backbone": {"name": "timm", "preset": "tiny"},
+        "head": {"name": "oft", "preset": "tiny", "horizon": 4},
+        "embodiment": {
+            "name": "libero_franka",
+            "state_rotation_6d": False,  # raw axis-angle: the synthetic stats apply as they are
+            "image_shapes": {"image": [3, 32, 32], "wrist_image": [3, 32, 32]},
+        },
+        "sim": {"name": "libero", "image_size": 32},
+        "eval": {"episodes": 1},
+    }
+    policy_dir = build_policy(recipe, stats=synthetic_stats(8, 7)).save_policy_dir(
+        tmp_path / "run" / "policy"
+    )
+    out = tmp_path / "eval"
+    args = ["sim.suite=[libero_goal,libero_spatial]", "task_ids=[0]", "max_steps=1", "wait_steps=0"]
+    assert main(["eval", str(policy_dir), "sim=libero", *args, "video=false", f"out={out}"]) == 0
+    printed = capsys.readouterr().out
+    assert "1 episodes per task (the recipe's eval.episodes)" in printed, printed
+    rows = {ln.split()[0]: ln.split()[-2] for ln in printed.splitlines() if ln.startswith("  libero_")}
+    assert rows == {"libero_goal": "1", "libero_spatial": "1"}, printed
+    assert "mean of 2 suites" in printed
+    for suite in ("libero_goal", "libero_spatial"):
+        where = out / suite / "policy"
+        summary = json.loads((where / "summary.json").read_text())
+        assert list(summary["suites"]["policy"]) == [suite] and summary["n"] == 1
+        (ep,) = [json.loads(p.read_text()) for p in (where / "episodes").glob("*.json")]
+        assert ep["suite"] == suite and ep["steps"] == 1 and ep["init_state"] == 0

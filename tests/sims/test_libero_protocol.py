@@ -58,6 +58,7 @@ def run_starvla_protocol_eval(
 
     from plug_vla.cli.main import main
     from plug_vla.compose.policy import VLAPolicy
+    from plug_vla.evaluation.evaluate import checkpoint_label
     from plug_vla.sims.libero import LiberoEnv
 
     calls: list[dict[str, Any]] = []
@@ -108,8 +109,9 @@ def run_starvla_protocol_eval(
     chunks = np.concatenate([c["actions"] for c in calls])  # the policy's chunks, dataset convention
     np.testing.assert_array_equal(acts[:, :6], chunks[:, :6])  # the arm as predicted
     np.testing.assert_array_equal(acts[:, 6], 1.0 - 2.0 * (chunks[:, 6] > 0.5))  # StarVLA's binarization
-    assert json.loads((out / "summary.json").read_text())["n"] == episodes
-    eps = sorted(json.loads(p.read_text())["init_state"] for p in (out / "episodes").glob("*.json"))
+    where = out / "libero_goal" / checkpoint_label(policy_dir)  # <out>/<suite>/<checkpoint>
+    assert json.loads((where / "summary.json").read_text())["n"] == episodes
+    eps = sorted(json.loads(p.read_text())["init_state"] for p in (where / "episodes").glob("*.json"))
     assert eps == list(range(episodes))  # the official init_states[episode]
     return acts
 
