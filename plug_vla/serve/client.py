@@ -2,7 +2,10 @@
 
 It has what :class:`plug_vla.evaluation.evaluate.PolicyActor` touches on a ``VLAPolicy`` (``predict_action``,
 ``embodiment.cameras()``, ``head.horizon``), so evaluation runs unchanged against a server:
-``plug-vla eval <policy_dir> ... --server ws://host:port``. The metadata frame is checked against the
+``plug-vla eval <policy_dir> ... --server ws://host:port``, or ``plug-vla eval --server ws://host:port`` with
+no policy directory: then :class:`RemoteEmbodiment` (cameras, state and action keys, the command mapping),
+the chunk size and the recipe's ``sim`` / ``eval`` sections come from the metadata frame, and no weights
+are loaded in the simulator's process. The metadata frame is checked against the
 local embodiment when one is given (the wrong policy behind a port is an error, not silent garbage), and
 a dropped connection is re-opened and the request sent again (requests carry no server-side state).
 """
@@ -85,6 +88,32 @@ class RemoteEmbodiment:
     def raw_action_dim(self) -> int:
         return int(self.meta.get("action_dim", sum(a.dim for a in self._action)))
 
+    @property
+    def command(self) -> str:
+        """How decoded actions become the simulator's command (the server's ``command`` entry)."""
+        return str((self.meta.get("command") or {}).get("kind", "identity"))
+
+    def to_command(self, actions: np.ndarray) -> np.ndarray:
+        """``Embodiment.to_command`` from the metadata: the declared gripper dims mapped to -1 open /
+        +1 close from their data's convention (libero_franka's), or the actions unchanged."""
+        cmd = self.meta.get("command") or {}
+        if cmd.get("kind") == "custom":
+            from plug_vla.core.contracts import ContractError
+
+            raise ContractError(
+                f"the served embodiment {self.name} maps actions to commands with its own to_command; "
+                "evaluate with its policy directory as well (plug-vla eval <dir> --server URL)"
+            )
+        if cmd.get("kind") != "grippers":
+            return actions
+        from plug_vla.embodiments.gripper import to_open_neg1_close_pos1
+
+        out = np.array(actions, dtype=np.float32, copy=True)
+        for g in cmd.get("grippers", []):
+            i = int(g["index"])
+            out[..., i] = to_open_neg1_close_pos1(out[..., i], g["convention"])
+        return out
+
 
 @dataclass
 class RemoteHead:
@@ -132,6 +161,36 @@ class RemotePolicy:
                 horizon,
             )
         self.head = RemoteHead(int(horizon or served or 1))
+
+    # -- what the server says about its policy ---------------------------------------------------
+    @property
+    def recipe(self) -> dict[str, Any]:
+        """The served policy's recipe sections an evaluation client follows (``sim``, ``eval``)."""
+        return dict(self.metadata.get("recipe") or {})
+
+    @property
+    def checkpoint(self) -> str:
+        """The served policy directory's or checkpoint's name (results are filed under it)."""
+        return str(self.metadata.get("checkpoint") or "server")
+
+    def require_description(self) -> None:
+        """Refuse a server whose metadata cannot stand in for the policy directory (an openpi server,
+        or a plug_vla server older than these keys), naming what is missing."""
+        from plug_vla.core.config import ConfigError
+
+        need = ("embodiment", "camera_keys", "image_shapes", "state_dims", "action_dim", "horizon", "command")
+        missing = [k for k in need if k not in self.metadata]
+        if missing:
+            raise ConfigError(
+                f"--server {self.url}: its metadata lacks {missing}, which evaluation without a policy "
+                "directory reads; give the policy directory too (plug-vla eval <dir> --server URL)"
+            )
+        if self.embodiment.command == "custom":
+            raise ConfigError(
+                f"--server {self.url}: the served embodiment {self.embodiment.name} maps actions to "
+                "commands with its own to_command; give the policy directory too (plug-vla eval <dir> "
+                "--server URL)"
+            )
 
     # -- connection ------------------------------------------------------------------------------
     def _connect(self) -> None:

@@ -257,12 +257,20 @@ class ObservationSpec:
                 "bad_dtype", f"image dtype {v.dtype} refused: send uint8 (or float in [0, 1])", wire
             )
         hwc = (chw[1], chw[2], chw[0])
+        resize_to: bool | None = None  # None: the policy's size already; else channels-last or not
         if v.shape not in (hwc, chw):
-            raise ProtocolError(
-                "bad_shape",
-                f"image shape {tuple(v.shape)}, expected (H, W, C) = {hwc} or (C, H, W) = {chw}",
-                wire,
-            )
+            c = chw[0]
+            if v.ndim == 3 and v.shape[-1] == c and min(v.shape[:2]) > 0:
+                resize_to = True
+            elif v.ndim == 3 and v.shape[0] == c and min(v.shape[1:]) > 0:
+                resize_to = False
+            else:
+                raise ProtocolError(
+                    "bad_shape",
+                    f"image shape {tuple(v.shape)}: expected {c} channels, as (H, W, {c}) or ({c}, H, W) "
+                    f"(any H, W is resized to the policy's {chw[1]} x {chw[2]})",
+                    wire,
+                )
         if v.dtype.kind == "f":
             if not np.isfinite(v).all():
                 raise ProtocolError("bad_value", "image holds NaN or Inf", wire)
@@ -270,6 +278,8 @@ class ObservationSpec:
                 raise ProtocolError(
                     "bad_value", "float images must be in [0, 1] (send uint8 for 0..255)", wire
                 )
+        if resize_to is not None:  # openpi's clients send 224 px whatever the policy reads
+            return resize_image(v, (chw[1], chw[2]), channels_last=resize_to)
         return v
 
     @staticmethod
@@ -325,8 +335,70 @@ def describe(policy: Any, aliases: Mapping[str, str], config: ServerConfig, safe
         "aliases": dict(aliases),
         "max_frame_bytes": config.limits.max_frame_bytes,
         "safety_filter": safety,
+        # images of another (H, W) are resized to image_shapes (ObservationSpec._image: resize_image)
+        "image_resize": "bilinear_antialias",
+        # what a client without the policy directory needs (plug-vla eval --server URL)
+        "command": command_map(emb),
+        "recipe": _recipe_sections(policy),
+        "checkpoint": _checkpoint(config.ckpt_path),
     }
     return meta
+
+
+def _recipe_sections(policy: Any) -> dict[str, Any]:
+    """The recipe's ``sim`` and ``eval`` sections (the simulator, its protocol, episodes, chunking)."""
+    recipe = getattr(getattr(policy, "meta", None), "recipe", None) or {}
+    return {k: recipe[k] for k in ("sim", "eval") if isinstance(recipe.get(k), Mapping)}
+
+
+def _checkpoint(path: str | None) -> str:
+    from plug_vla.evaluation.evaluate import checkpoint_label
+
+    return checkpoint_label(path) if path else "server"
+
+
+def command_map(emb: Any) -> dict[str, Any]:
+    """``Embodiment.to_command`` as data, for a client without the embodiment: ``identity``; ``grippers``
+    (raw action indices and their data's convention, mapped to -1 open / +1 close as libero_franka
+    does); or ``custom`` when the embodiment's own mapping is neither (checked on probe actions)."""
+    from plug_vla.embodiments.base import Embodiment
+    from plug_vla.embodiments.gripper import to_open_neg1_close_pos1
+
+    if getattr(type(emb), "to_command", Embodiment.to_command) is Embodiment.to_command:
+        return {"kind": "identity"}
+    offsets, i = {}, 0
+    for vk in emb.action_keys():
+        for j in range(vk.dim):
+            offsets[(vk.key, vk.start + j)] = i + j
+        i += vk.dim
+    grippers = [
+        {"index": offsets[(g.key, g.index)], "convention": str(g.convention)}
+        for g in emb.grippers()
+        if (g.key, g.index) in offsets
+    ]
+    probe = np.tile(np.linspace(-1.5, 1.5, 13, dtype=np.float32)[:, None], (1, i))
+    want = np.asarray(emb.to_command(probe.copy()), dtype=np.float32)
+    got = probe.copy()
+    for g in grippers:
+        got[:, g["index"]] = to_open_neg1_close_pos1(got[:, g["index"]], g["convention"])
+    if want.shape == got.shape and np.array_equal(want, got):
+        return {"kind": "grippers" if grippers else "identity", "grippers": grippers}
+    return {"kind": "custom"}
+
+
+def resize_image(img: np.ndarray, size: tuple[int, int], channels_last: bool) -> np.ndarray:
+    """An image of any (H, W) -> ``size`` as (H, W, C) uint8: bilinear with antialiasing on uint8, the
+    call the data module resizes its images with (``torchvision.transforms.v2.functional.resize``,
+    ``antialias=True``); float images in [0, 1] become uint8 first, as ``Embodiment.encode`` does."""
+    import torch
+    from torchvision.transforms.v2.functional import resize
+
+    t = torch.from_numpy(np.ascontiguousarray(img))
+    if channels_last:
+        t = t.permute(2, 0, 1)
+    if t.dtype != torch.uint8:
+        t = (t.float() * 255.0).round_().clamp_(0, 255).to(torch.uint8)
+    return resize(t, list(size), antialias=True).permute(1, 2, 0).contiguous().numpy()
 
 
 class PolicyServer:

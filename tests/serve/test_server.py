@@ -11,6 +11,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+import torch
 import websockets
 from websockets.sync.client import ClientConnection
 
@@ -97,7 +98,9 @@ BAD: dict[str, tuple[Any, str, str | None]] = {
     "missing_camera": (lambda o: good_frame(without(o, WRIST)), "missing_key", WRIST),
     "missing_state": (lambda o: good_frame(without(o, STATE)), "missing_key", STATE),
     "missing_prompt": (lambda o: packb(o), "missing_key", "prompt"),
-    "wrong_image_shape": (lambda o: good_frame({**o, FRONT: np.zeros((16, 16, 3), np.uint8)}), "bad_shape", FRONT),
+    # another (H, W) is resized (test_images_of_another_size_are_resized...); another channel count is not
+    "wrong_image_channels": (lambda o: good_frame({**o, FRONT: np.zeros((224, 224, 4), np.uint8)}), "bad_shape", FRONT),
+    "grayscale_image": (lambda o: good_frame({**o, WRIST: np.zeros((224, 224), np.uint8)}), "bad_shape", WRIST),
     "wrong_image_dtype": (lambda o: good_frame({**o, FRONT: np.zeros((32, 32, 3), np.int32)}), "bad_dtype", FRONT),
     "float_image_0_255": (lambda o: good_frame({**o, FRONT: o[FRONT].astype(np.float32)}), "bad_value", FRONT),
     "short_state": (lambda o: good_frame({**o, STATE: np.zeros(5, np.float32)}), "bad_shape", STATE),
@@ -395,3 +398,80 @@ def test_remote_policy_reconnects_after_a_server_restart(tiny_policy: Any, obs: 
             r.predict_action(obs, PROMPT)  # nobody listens any more
     finally:
         r.close()
+
+
+def test_images_of_another_size_are_resized_as_the_data_module_resizes(obs: dict, tiny_policy: Any) -> None:
+    """openpi's clients send 224 px: a 224-px request to the 32-px policy gets the action of the same
+    images resized by torchvision's ``resize(antialias=True)`` on uint8 (the data module's call), in
+    every layout the server accepts; a float image in [0, 1] is quantized to uint8 first."""
+    from torchvision.transforms.v2.functional import resize
+
+    rng = np.random.default_rng(11)
+    big = {k: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for k in (FRONT, WRIST)}
+
+    def small(img: np.ndarray) -> np.ndarray:  # the reference, independent of the server's code
+        t = resize(torch.from_numpy(img).permute(2, 0, 1), [32, 32], antialias=True)
+        return t.permute(1, 2, 0).numpy()
+
+    want = tiny_policy.predict_action({**{k: small(v) for k, v in big.items()}, STATE: obs[STATE]}, PROMPT)
+    assert np.abs(want - tiny_policy.predict_action(obs, PROMPT)).max() > 1e-4  # the images matter
+    wide = rng.integers(0, 256, (96, 160, 3), dtype=np.uint8)  # another aspect ratio: resized as well
+    server = PolicyServer(
+        tiny_policy, ServerConfig(port=0, torch_threads=1)
+    ).start_in_thread()  # 32 MiB frames
+    c = Conn(server.url)
+    try:
+        assert c.meta["image_resize"] == "bilinear_antialias"
+        for req in (
+            {**big, STATE: obs[STATE]},
+            {**{k: v.transpose(2, 0, 1).copy() for k, v in big.items()}, STATE: obs[STATE]},  # (C, H, W)
+            {
+                "observation/front": big[FRONT],
+                "observation/wrist": big[WRIST],
+                "observation/state": obs[STATE],
+            },
+        ):
+            np.testing.assert_array_equal(c.ask(packb({**req, "prompt": PROMPT}))["actions"], want)
+        as_float = {k: (v.astype(np.float32) / 255.0) for k, v in big.items()}  # exact levels / 255
+        got = c.ask(packb({**as_float, STATE: obs[STATE], "prompt": PROMPT}))["actions"]
+        np.testing.assert_array_equal(got, want)
+        want_wide = tiny_policy.predict_action(
+            {FRONT: small(wide), WRIST: obs[WRIST], STATE: obs[STATE]}, PROMPT
+        )
+        got = c.ask(packb({FRONT: wide, WRIST: obs[WRIST], STATE: obs[STATE], "prompt": PROMPT}))["actions"]
+        np.testing.assert_array_equal(got, want_wide)
+    finally:
+        c.close()
+        server.stop()
+
+
+def test_command_map_reproduces_the_embodiments_to_command() -> None:
+    """A client without the embodiment maps actions to commands from the metadata exactly as the
+    embodiment would: libero_franka's StarVLA gripper binarized, LIBERO's own data unchanged."""
+    from plug_vla.core.registry import EMBODIMENTS
+    from plug_vla.serve.client import RemoteEmbodiment
+    from plug_vla.serve.server import command_map
+
+    cls = EMBODIMENTS.get("libero_franka")
+    acts = np.random.default_rng(0).uniform(-1.2, 1.2, (5, 7)).astype(np.float32)
+    acts[:, 6] = [0.0, 0.2, 0.5, 0.51, 1.0]
+    for conv in ("open_1_close_0", "open_neg1_close_pos1"):
+        emb = cls(cls.Config(gripper_convention=conv))
+        remote = RemoteEmbodiment({"command": command_map(emb)})
+        assert remote.command == "grippers"
+        np.testing.assert_array_equal(remote.to_command(acts), emb.to_command(acts))
+    starvla = RemoteEmbodiment({"command": command_map(cls(cls.Config(gripper_convention="open_1_close_0")))})
+    np.testing.assert_array_equal(starvla.to_command(acts)[:, 6], [1, 1, 1, -1, -1])  # 1 - 2 (g > 0.5)
+    np.testing.assert_array_equal(starvla.to_command(acts)[:, :6], acts[:, :6])
+    demo = EMBODIMENTS.get("demo_arm")
+    assert command_map(demo(demo.Config())) == {"kind": "identity"}
+
+    class Odd(cls):  # a to_command the metadata cannot express: the client must refuse it
+        def to_command(self, actions: np.ndarray) -> np.ndarray:
+            return np.asarray(actions) * 2.0
+
+    odd = RemoteEmbodiment({"command": command_map(Odd(cls.Config()))})
+    from plug_vla.core.contracts import ContractError
+
+    with pytest.raises(ContractError, match="own to_command"):
+        odd.to_command(acts)
