@@ -37,6 +37,9 @@ class DemoConfig:
     # (3679 frames), recorded in ~45 s on 2 cores
     episodes: int = 300
     eval_episodes: int = 50
+    # control steps per evaluation episode (the sim's max_steps for evaluation only; recording keeps
+    # the recipe's, so the expert's demonstrations are never cut): None = the recipe's sim.max_steps
+    eval_steps: int | None = None
     workers: int = 2
     overrides: list[str] = field(default_factory=list)
     reuse_dataset: bool = True
@@ -150,9 +153,12 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     t_train = time.perf_counter() - t0 - t_data
     policy_dir = result["policy_dir"]
 
-    n_tasks = 2
     from plug_vla.evaluation.evaluate import make_sim
 
+    if cfg.eval_steps is not None:
+        if cfg.eval_steps < 1:
+            raise ValueError(f"--eval-steps: must be >= 1, got {cfg.eval_steps}")
+        sim_node = {**sim_node, "max_steps": int(cfg.eval_steps)}
     env = make_sim(sim_node)
     n_tasks = len(env.tasks())
     env.close()
@@ -163,9 +169,15 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             video = str(out / f"rollout_{actor}.mp4") if i == 0 and actor in ("policy", "expert") else None
             jobs.append(Job(seed=s, task=i % n_tasks, actor=actor, video=video))
     _log(f"evaluating {len(seeds)} held-out seeds x 4 actors on {cfg.workers} workers")
+    policy = None
+    if cfg.workers <= 0 or len(jobs) <= 1:  # in this process: run_jobs gets the policy itself
+        from plug_vla.compose.policy import VLAPolicy
+
+        policy = VLAPolicy.from_dir(policy_dir)
     recs = run_jobs(
         jobs,
         sim_node,
+        policy=policy,
         policy_dir=policy_dir,
         workers=cfg.workers,
         desc="demo eval",

@@ -396,6 +396,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         out=args.out,
         episodes=args.episodes,
         eval_episodes=args.eval_episodes,
+        eval_steps=args.eval_steps,
         workers=args.workers,
         overrides=args.overrides,
         reuse_dataset=not args.fresh,
@@ -496,9 +497,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="expert episodes to record, each scene once per instruction (default %(default)s)",
     )
     s.add_argument("--eval-episodes", type=int, default=50, help="held-out evaluation episodes per actor")
-    s.add_argument("--workers", type=int, default=2)
+    s.add_argument(
+        "--eval-steps",
+        type=int,
+        default=None,
+        help="control steps per evaluation episode (default: the recipe's sim.max_steps; recording keeps it)",
+    )
+    s.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="processes for recording and evaluation (0: all in this process)",
+    )
     s.add_argument("--fresh", action="store_true", help="re-record the dataset even if one exists")
-    s.add_argument("overrides", nargs="*", help="recipe overrides, e.g. head=flow trainer.max_steps=500")
+    s.add_argument(
+        "overrides",
+        nargs="*",
+        help="recipe overrides, e.g. head=flow trainer.max_steps=500; a quick look: backbone.preset=tiny "
+        "trainer.max_steps=2 data.batch_size=8 with --episodes 4 --eval-episodes 1 --eval-steps 4 --workers 0",
+    )
     s.set_defaults(fn=cmd_demo)
 
     for extra in _extra_commands():
