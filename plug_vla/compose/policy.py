@@ -31,6 +31,8 @@ from plug_vla.heads.base import Head
 log = logging.getLogger(__name__)
 
 WEIGHTS = "model.safetensors"
+# the key of a training checkpoint holding what a policy directory adds to the weights and configs
+CKPT_KEY = "plug_vla_policy"
 
 
 @dataclass
@@ -80,6 +82,7 @@ class VLAPolicy(L.LightningModule):
         self.optim = optim or OptimConfig()
         self.meta = meta
         self.skipped_steps: list[dict[str, Any]] = []
+        self.checkpoint_info: dict[str, Any] | None = None  # set when loaded from a checkpoint
         self._last_episodes: list[int] = []
         # plain data only: checkpoints must load with torch.load(weights_only=True)
         self.save_hyperparameters(
@@ -214,11 +217,15 @@ class VLAPolicy(L.LightningModule):
         return out
 
     # -- policy directory ---------------------------------------------------------------------------
-    def save_policy_dir(self, path: str | Path, state: dict[str, Tensor] | None = None) -> Path:
+    def save_policy_dir(
+        self, path: str | Path, state: dict[str, Tensor] | None = None, assets: dict[str, bytes] | None = None
+    ) -> Path:
         """Write the policy directory atomically (temp sibling, fsync, manifest, rename).
 
         ``state``: the full weights when this module's own ``state_dict`` would be a shard (FSDP
-        gathers them on every rank first; see ``plug_vla.training.train.full_state_for_policy``)."""
+        gathers them on every rank first; see ``plug_vla.training.train.full_state_for_policy``).
+        ``assets``: the asset files' bytes as a checkpoint kept them (an export writes those, not a
+        re-save of the tokenizers loaded from them)."""
         if self.meta is None:
             raise ValueError("policy has no PolicyMeta (build it with plug_vla.compose.build.build_policy)")
         state = state if state is not None else self.state_dict()
@@ -242,9 +249,35 @@ class VLAPolicy(L.LightningModule):
             (tmp / "schema.json").write_text(json.dumps(self.embodiment.describe(), indent=1, default=str))
             (tmp / "assets" / "backbone").mkdir(parents=True)
             (tmp / "assets" / "head").mkdir(parents=True)
-            self.backbone.save_assets(tmp / "assets" / "backbone")
-            self.head.save_assets(tmp / "assets" / "head")
+            if assets is None:
+                self.backbone.save_assets(tmp / "assets" / "backbone")
+                self.head.save_assets(tmp / "assets" / "head")
+            for rel, data in (assets or {}).items():
+                (tmp / "assets" / rel).parent.mkdir(parents=True, exist_ok=True)
+                (tmp / "assets" / rel).write_bytes(data)
         return path
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Every training checkpoint carries the stats and assets (tokenizers) a policy directory
+        adds to weights and configs, so any checkpoint loads, serves and exports as a policy
+        (``plug_vla/compose/load.py``). Plain str/bytes: ``torch.load(weights_only=True)`` reads them."""
+        if self.embodiment.stats is None:
+            return
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="plug_vla_assets_") as tmp:
+            root = Path(tmp)
+            for part, obj in (("backbone", self.backbone), ("head", self.head)):
+                (root / part).mkdir()
+                obj.save_assets(root / part)
+            assets = {
+                f.relative_to(root).as_posix(): f.read_bytes() for f in sorted(root.rglob("*")) if f.is_file()
+            }
+        checkpoint[CKPT_KEY] = {
+            "format": "plug_vla.policy/1",
+            "stats": self.embodiment.stats_json(),
+            "assets": assets,
+        }
 
     @classmethod
     def from_dir(cls, path: str | Path, map_location: str = "cpu", verify: bool = True) -> VLAPolicy:
@@ -277,7 +310,10 @@ class VLAPolicy(L.LightningModule):
         """Load a policy directory's weights strictly (every key, every shape): ``from_dir`` and a
         fine-tune's ``init.policy`` share it. The caller verified the manifest."""
         path = Path(path)
-        state = load_file(str(path / WEIGHTS), device=map_location)
+        self.load_state_strict(load_file(str(path / WEIGHTS), device=map_location), str(path))
+
+    def load_state_strict(self, state: dict[str, Tensor], where: str) -> None:
+        """Every key and every shape, or an error naming the first differences and ``where``."""
         own = self.state_dict()
         shapes = [
             f"{k} {tuple(v.shape)} (model {tuple(own[k].shape)})"
@@ -288,7 +324,7 @@ class VLAPolicy(L.LightningModule):
         unexpected = [k for k in state if k not in own]
         if missing or unexpected or shapes:
             raise IntegrityError(
-                f"{path}: weights do not match the model: missing {missing[:5]}, unexpected "
+                f"{where}: weights do not match the model: missing {missing[:5]}, unexpected "
                 f"{unexpected[:5]}, other shapes {shapes[:5]}"
             )
         self.load_state_dict(state, strict=True)

@@ -112,10 +112,22 @@ class LerobotPolicy:
         return action.detach().cpu().float().numpy().reshape(1, -1)  # a one-step chunk (1, D)
 
 
+def eval_policy_path(path: str | Path) -> tuple[Path, str]:
+    """What ``plug-vla eval <path>`` evaluates, and how a run directory was resolved: a lerobot
+    policy directory as given; a plug_vla policy directory, checkpoint or run directory through
+    ``plug_vla.compose.load`` (a run: its final policy/, else its latest verified checkpoint)."""
+    if is_lerobot_policy_dir(path):
+        return Path(path), ""
+    from plug_vla.compose.load import resolve_policy_path
+
+    src = resolve_policy_path(path)
+    return src.path, src.note
+
+
 def load_eval_policy(path: str | Path) -> Any:
-    """A plug_vla policy directory -> VLAPolicy; a lerobot one -> LerobotPolicy."""
+    """A plug_vla policy directory or training checkpoint -> VLAPolicy; a lerobot one -> LerobotPolicy."""
     if is_lerobot_policy_dir(path):
         return LerobotPolicy(path)
-    from plug_vla.compose.policy import VLAPolicy
+    from plug_vla.compose.load import load_policy
 
-    return VLAPolicy.from_dir(path)
+    return load_policy(path)

@@ -8,7 +8,6 @@ import logging
 import os
 import signal
 import sys
-from pathlib import Path
 from typing import Any
 
 API_KEY_ENV = "PLUG_VLA_API_KEY"
@@ -29,7 +28,7 @@ def _aliases(items: list[str]) -> dict[str, str]:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from plug_vla.compose.policy import VLAPolicy
+    from plug_vla.compose.load import load_policy, resolve_policy_path
     from plug_vla.serve.protocol import Limits
     from plug_vla.serve.safety_hook import load_safety
     from plug_vla.serve.server import PolicyServer, ServerConfig
@@ -38,7 +37,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.torch_threads)
-    policy = VLAPolicy.from_dir(Path(args.policy_dir), map_location=args.device)
+    source = resolve_policy_path(args.policy_dir)  # a policy directory, checkpoint or run directory
+    if source.note:
+        print(f"policy: {source.note}", flush=True)
+    policy = load_policy(source, map_location=args.device)
     policy.to(args.device)
     limits = Limits(max_frame_bytes=int(args.max_frame_mb * 2**20))
     cfg = ServerConfig(
@@ -46,7 +48,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         aliases=_aliases(args.alias), default_aliases=not args.no_default_aliases,
         default_prompt=args.default_prompt, error_format=args.error_format, limits=limits,
         torch_threads=args.torch_threads, log_requests=not args.quiet,
-        wire=args.wire, unnorm_key=args.unnorm_key, ckpt_path=str(Path(args.policy_dir).resolve()),
+        wire=args.wire, unnorm_key=args.unnorm_key, ckpt_path=str(source.path.resolve()),
     )  # fmt: skip
     from plug_vla.heads.chunking import ChunkExecution
     from plug_vla.serve.chunk_hook import chunk_factory
@@ -99,7 +101,12 @@ def add_parser(sub: Any) -> None:
                     "such as openpi's observation/image) plus 'prompt'; replies: {'actions': (H, D)}. "
                     "GET /healthz answers 200 on the same port.",
     )  # fmt: skip
-    s.add_argument("policy_dir")
+    s.add_argument(
+        "policy_dir",
+        metavar="POLICY",
+        help="a policy directory, a training checkpoint (<run>/checkpoints/stepN) or a run directory "
+        "(its final policy/, else its latest verified checkpoint)",
+    )
     s.add_argument("--host", default="127.0.0.1", help="interface to bind (default loopback only)")
     s.add_argument("--port", type=int, default=8000, help="TCP port (0: any free port, printed when ready)")
     s.add_argument(
