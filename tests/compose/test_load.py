@@ -190,8 +190,8 @@ def test_predict_defaults_to_the_val_split_with_per_dim_errors_and_a_plot(
     w, h = _png_size(png)
     assert w >= 400 and h >= 300 and png.stat().st_size > 10_000, (w, h, png.stat().st_size)
     # a policy directory (the run's final one) recomputes the same split from its recipe
-    res = predict_frames(run / "policy", frames=2)
+    res = predict_frames(run / "policy", frames=2)  # the first and the last frame: both episodes
     assert res["episodes"] == val and res["episodes_from"].startswith("the recipe's validation split")
     # explicit episodes still win
-    res = predict_frames(run / "policy", tiny_demo_dataset, frames=2, episodes=[0])
+    res = predict_frames(run / "policy", tiny_demo_dataset, frames=1, episodes=[0])
     assert res["episodes"] == [0] and res["episodes_from"] == "--episodes"
