@@ -11,9 +11,13 @@ stitched from the chunks this connection has seen so far:
 - ``ensemble``: for each of the next K steps, ACT's weighted mean of every chunk covering it,
   weights ``exp(-ensemble_decay * i)`` with i = 0 for the oldest, normalized to 1.
 
-So the client runs every action of a reply, then asks again. ``rtc`` is refused: it inpaints the
-old chunk inside the head, before the model has produced anything, which a filter on the served
-chunk cannot do. The stitching runs before ``--safety`` (the filter sees what is executed).
+- ``rtc``: the head inpaints the previous chunk's unexecuted tail while it predicts the new one, so
+  it cannot work on an already predicted chunk: the connection's executor then runs the policy
+  itself (``ChunkPlan``: the evaluation actor ``plug-vla eval chunking.mode=rtc`` runs, the old
+  tail taken back to model space against the request's state), and the reply is its next K actions.
+
+So the client runs every action of a reply, then asks again. The stitching runs before ``--safety``
+(the filter sees what is executed).
 """
 
 from __future__ import annotations
@@ -49,6 +53,32 @@ class ChunkStitch:
         return torch.stack(out).numpy().astype(np.float32)
 
 
+class ChunkPlan:
+    """One connection's RTC executor around the policy: ``plan(raw_obs, prompt) -> (K, D)``.
+
+    The server calls ``plan`` instead of ``predict_action`` (``PolicyServer._infer``): the prediction
+    happens inside the executor, with the previous reply's unexecuted tail as the head's prefix."""
+
+    def __init__(
+        self, policy: Any, chunking: ChunkExecution, safety: Callable[..., np.ndarray] | None
+    ) -> None:
+        from plug_vla.evaluation.evaluate import PolicyActor
+
+        self.actor = PolicyActor(policy, chunking)
+        self.execute = self.actor.executor.execute
+        self.safety = safety
+
+    @property
+    def last_report(self) -> dict[str, Any] | None:
+        return getattr(self.safety, "last_report", None)
+
+    def plan(self, raw_obs: Mapping[str, np.ndarray], prompt: str) -> np.ndarray:
+        self.actor.told = prompt
+        out = torch.stack([self.actor.executor(dict(raw_obs))[0] for _ in range(self.execute)])
+        actions = out.numpy().astype(np.float32)
+        return actions if self.safety is None else np.asarray(self.safety(actions, raw_obs))
+
+
 class Chain:
     """Filters applied in order; ``last_report`` is the last one's that has one (the safety filter)."""
 
@@ -73,22 +103,29 @@ def chunk_factory(
     chunking: ChunkExecution | None,
     horizon: int,
     safety: Callable[[], Callable[..., np.ndarray]] | None = None,
-) -> Callable[[], Callable[..., np.ndarray]] | None:
-    """Per-connection filters: the stitching (when ``chunking`` is given), then the safety filter."""
+    policy: Any = None,
+) -> Callable[[], Any] | None:
+    """Per-connection filters: the stitching (when ``chunking`` is given), then the safety filter;
+    for ``rtc`` a ``ChunkPlan`` around ``policy`` (which it needs)."""
     from plug_vla.core.config import ConfigError
 
     if chunking is None:
         return safety
-    if chunking.mode == "rtc":
-        raise ConfigError(
-            "--chunking mode=rtc: real-time chunking inpaints the previous chunk inside the head, which the "
-            "server cannot do to an already predicted chunk; use mode=replan or mode=ensemble, or run RTC "
-            "in-process (plug-vla eval chunking.mode=rtc)"
-        )
     try:
         chunking.steps(horizon)  # execute + delay must fit the horizon: fail at startup
     except ValueError as e:
         raise ConfigError(f"--chunking: {e}") from None
+    if chunking.mode == "rtc":
+        if policy is None or not hasattr(policy, "predict_chunk"):
+            raise ConfigError(
+                "--chunking mode=rtc: real-time chunking inpaints the previous chunk inside the head, so the "
+                "server needs the policy in process (a VLAPolicy); use mode=replan or mode=ensemble otherwise"
+            )
+
+        def plan() -> ChunkPlan:
+            return ChunkPlan(policy, chunking, safety() if safety is not None else None)
+
+        return plan
 
     def factory() -> Callable[..., np.ndarray]:
         stitch = ChunkStitch(chunking, horizon)

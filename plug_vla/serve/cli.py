@@ -54,7 +54,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from plug_vla.serve.chunk_hook import chunk_factory
 
     chunking = ChunkExecution.from_cli(args.chunking)
-    filters = chunk_factory(chunking, int(policy.head.horizon), load_safety(args.safety, policy))
+    filters = chunk_factory(chunking, int(policy.head.horizon), load_safety(args.safety, policy), policy)
     server = PolicyServer(policy, cfg, safety_factory=filters)
     if args.host not in ("127.0.0.1", "localhost", "::1") and not cfg.api_key:
         print(

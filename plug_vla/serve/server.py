@@ -638,11 +638,15 @@ class PolicyServer:
         from plug_vla.core.contracts import ContractError
 
         t0 = time.perf_counter()
+        plan = getattr(action_filter, "plan", None)  # RTC: the connection's executor runs the policy
         try:
-            actions = np.asarray(self.policy.predict_action(raw, prompt))
+            if plan is not None:
+                actions = np.asarray(plan(raw, prompt))
+            else:
+                actions = np.asarray(self.policy.predict_action(raw, prompt))
         except ContractError as e:
             raise ProtocolError("bad_observation", str(e)) from None
-        if action_filter is not None:
+        if action_filter is not None and plan is None:
             actions = np.asarray(action_filter(actions, raw))
         infer_ms = (time.perf_counter() - t0) * 1000
         if actions.ndim != 2 or not math.prod(actions.shape):

@@ -69,9 +69,49 @@ def test_replan_with_delay_runs_the_old_chunks_actions_first() -> None:
 
 def test_serve_refuses_rtc_and_oversized_execute() -> None:
     with pytest.raises(ConfigError, match="mode=rtc"):
-        chunk_factory(ChunkExecution(mode="rtc"), 8)
+        chunk_factory(ChunkExecution(mode="rtc"), 8)  # no policy to run the executor around
     with pytest.raises(ConfigError, match="horizon"):
         chunk_factory(ChunkExecution(execute=9), 8)
     with pytest.raises(ConfigError, match="chunking.mdoe"):
         ChunkExecution.from_cli(["mdoe=ensemble"])
     assert chunk_factory(None, 8) is None  # no flag: whole chunks, as before
+
+
+def test_served_rtc_inpaints_the_previous_replys_unexecuted_tail(tiny_policy: Any) -> None:
+    """``--chunking mode=rtc``: the connection's executor runs the policy itself, so the second
+    request's prediction gets the first chunk's unexecuted tail (taken back to model space) and the
+    RTC weights, and each reply is the next ``execute`` actions."""
+    import torch
+
+    from plug_vla.serve.server import PolicyServer, ServerConfig
+
+    h, k = int(tiny_policy.head.horizon), 2
+    rng = np.random.default_rng(5)
+    observations = [make_obs(tiny_policy.embodiment, rng) for _ in range(2)]
+    whole = np.asarray(tiny_policy.predict_action(observations[0], "pick the red cube"))
+    seen: list[dict[str, Any]] = []
+    model_chunks: list[torch.Tensor] = []
+    inner = tiny_policy.predict_chunk
+
+    def predict_chunk(obs: Any, **kw: Any) -> Any:
+        seen.append(kw)
+        out = inner(obs, **kw)
+        model_chunks.append(out.actions.clone())
+        return out
+
+    factory = chunk_factory(ChunkExecution(mode="rtc", execute=k), h, None, tiny_policy)
+    tiny_policy.predict_chunk = predict_chunk  # type: ignore[method-assign]
+    srv = PolicyServer(tiny_policy, ServerConfig(port=0), safety_factory=factory).start_in_thread()
+    client = RemotePolicy(srv.url)
+    try:
+        replies = [client.predict_action(o, "pick the red cube") for o in observations]
+    finally:
+        client.close()
+        srv.stop()
+        del tiny_policy.predict_chunk
+    assert [r.shape for r in replies] == [(k, whole.shape[1])] * 2
+    np.testing.assert_allclose(replies[0], whole[:k], rtol=1e-5, atol=1e-6)  # no prefix on the first
+    assert len(seen) == 2 and seen[0] == {}
+    prefix, weights = seen[1]["prefix_actions"], seen[1]["prefix_weights"]
+    torch.testing.assert_close(prefix[:, : h - k], model_chunks[0][:, k:], rtol=1e-4, atol=1e-4)
+    assert float(weights[: h - k].min()) > 0 and float(weights[h - k :].abs().max()) == 0.0
