@@ -514,7 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
         "overrides",
         nargs="*",
         help="recipe overrides, e.g. head=flow trainer.max_steps=500; a quick look: backbone.preset=tiny "
-        "trainer.max_steps=2 data.batch_size=8 with --episodes 4 --eval-episodes 1 --eval-steps 4 --workers 0",
+        "trainer.max_steps=2 data.batch_size=8 with --episodes 4 --eval-episodes 1 --eval-steps 12 --workers 0",
     )
     s.set_defaults(fn=cmd_demo)
 

@@ -30,13 +30,13 @@ def replay_episode(
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from plug_vla.compose.policy import VLAPolicy
+    from plug_vla.compose.load import load_policy
     from plug_vla.core.contracts import ActionChunk
     from plug_vla.data.datamodule import FrameSource
     from plug_vla.evaluation.evaluate import PolicyActor
 
     root = Path(root)
-    policy = VLAPolicy.from_dir(policy_dir).eval()
+    policy = load_policy(policy_dir).eval()  # a policy dir, a training checkpoint or a run dir
     emb, horizon = policy.embodiment, int(policy.head.horizon)
     actor = PolicyActor(policy, chunking)  # its raw -> model-space hand-over for RTC's old tail
     ds = LeRobotDataset(

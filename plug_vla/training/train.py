@@ -451,7 +451,7 @@ def train(
     from lightning.pytorch.loggers import CSVLogger
 
     from plug_vla.training.callbacks import SimEvalCallback, StepLog
-    from plug_vla.training.checkpoint import AtomicCheckpoint, DirCheckpointIO, find_resume
+    from plug_vla.training.checkpoint import AtomicCheckpoint, DirCheckpointIO, find_resume, verify_resume
     from plug_vla.training.faults import fault_callbacks
 
     p = prepare(cfg)
@@ -549,7 +549,7 @@ def train(
             point.report()
             ckpt_path = str(point.path) if point.path else None
         elif p.run.resume:
-            ckpt_path = p.run.resume
+            ckpt_path = verify_resume(p.run.resume)  # a directory named by hand is verified too
         if trainer.world_size == 1:  # ranks of a distributed run would stop at different steps
             stopper.install()
         try:
