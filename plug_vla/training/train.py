@@ -62,6 +62,10 @@ class TrainerConfig:
     logger: Literal["csv", "wandb", "csv+wandb"] = "csv"
     wandb_mode: Literal["offline", "online", "disabled"] = "offline"
     wandb_project: str = "plug_vla"
+    # Lightning's DeviceStatsMonitor in the callbacks (GPU memory per step: torch.cuda.memory_stats, e.g.
+    # allocated_bytes.all.peak; on the CPU psutil's memory / CPU percentages): "auto" = on when
+    # training on CUDA. Logged to the run's loggers (<run>/logs/metrics.csv) every log_every_n_steps.
+    device_stats: bool | Literal["auto"] = "auto"
 
 
 @dataclass
@@ -378,6 +382,22 @@ def resume_command(command: Sequence[str] | None, cfg: dict[str, Any], run_dir: 
     return shlex.join([*base, f"++run.dir={run_dir.resolve()}", "++run.resume=auto"])
 
 
+def device_stats_on(t: TrainerConfig) -> bool:
+    """Whether ``trainer.device_stats`` adds Lightning's DeviceStatsMonitor ("auto": on CUDA only)."""
+    import torch
+
+    acc = str(t.accelerator).lower()
+    cuda = acc in ("gpu", "cuda") or (acc == "auto" and torch.cuda.is_available())
+    if t.device_stats == "auto":
+        return cuda
+    if t.device_stats and acc in ("cpu", "auto") and not cuda:
+        import importlib.util
+
+        if importlib.util.find_spec("psutil") is None:  # Lightning's CPU stats come from psutil
+            raise ConfigError("trainer.device_stats=true on the CPU needs psutil (pip install psutil)")
+    return bool(t.device_stats)
+
+
 class StopOnInterrupt(L.Callback):
     """The first Ctrl-C finishes the optimizer step under way, writes a checkpoint there and stops
     (so ``run.resume=auto`` continues from that very step); a second one stops at once through
@@ -505,6 +525,10 @@ def train(
         if t.step_log != "off":
             callbacks.append(StepLog(run_dir / "steps.jsonl", batches=t.step_log == "batches"))
         callbacks += fault_callbacks()  # none unless a test sets PLUG_VLA_FAULT_NAN_AT
+        if device_stats_on(t):
+            from lightning.pytorch.callbacks import DeviceStatsMonitor
+
+            callbacks.append(DeviceStatsMonitor())
         sim_eval = None
         if p.eval.every_n_steps > 0:
             sim_eval = SimEvalCallback(
