@@ -4,11 +4,17 @@ Generic over ``SimEnv``: the env supplies ``lerobot_features()``, observations i
 an ``expert()``. Rollouts may run in worker processes; writing (parquet, video encoding, stats)
 always happens in the calling process, in seed order, so the dataset does not depend on ``workers``.
 Failed expert episodes are counted and, with ``only_success``, left out.
+
+lerobot's writer keeps no per-episode seed, so beside ``meta/`` goes ``meta/plug_vla_episodes.json``
+(``EPISODES_SIDECAR``): the simulator (registry name and config) and, per episode, the seed, task
+index, instruction, recorded success and, where the expert perturbs what it executes (DART noise),
+the executed actions. ``plug-vla replay`` resets the sim from it and replays the episode.
 """
 
 from __future__ import annotations
 
 import itertools
+import json
 import multiprocessing as mp
 import pickle
 import shutil
@@ -22,7 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
+from plug_vla.core.config import to_dict
 from plug_vla.sims.base import SimEnv
+
+EPISODES_SIDECAR = "meta/plug_vla_episodes.json"  # relative to the dataset root
+SIDECAR_FORMAT = 1
 
 
 @dataclass
@@ -34,6 +44,9 @@ class Episode:
     instruction: str
     success: bool
     frames: list[dict[str, np.ndarray]]
+    # what the env executed per frame when that differs from the recorded action (DART noise), else None
+    executed: list[np.ndarray] | None = None
+    init_episode: int | None = None  # a sim's own init-state index where it has one (LIBERO's episode)
 
 
 @dataclass
@@ -82,15 +95,79 @@ def rollout_expert(env: SimEnv, seed: int, task: int | None = None) -> Episode:
     expert.reset(env)
     perturb = getattr(expert, "perturb", None)
     frames: list[dict[str, np.ndarray]] = []
+    executed: list[np.ndarray] = []
     success = False
     for _ in range(env.task.max_steps):
         action = np.asarray(expert.act(env), dtype=np.float32)
         frames.append({**env.dataset_frame(obs), "action": action})
-        obs, info = env.step(action if perturb is None else perturb(action))
+        run = action if perturb is None else np.asarray(perturb(action), dtype=np.float32)
+        executed.append(run)
+        obs, info = env.step(run)
         success = info.success
         if info.done:
             break
-    return Episode(int(seed), env.task.index, env.instruction, bool(success), frames)
+    same = all(np.array_equal(f["action"], e) for f, e in zip(frames, executed, strict=True))
+    init = getattr(env, "episode", None)
+    return Episode(
+        int(seed),
+        env.task.index,
+        env.instruction,
+        bool(success),
+        frames,
+        executed=None if same else executed,
+        init_episode=int(init) if isinstance(init, int | np.integer) else None,
+    )
+
+
+def sim_name(env: SimEnv) -> str | None:
+    """The ``plug_vla.sims`` registry name of ``env``'s class (read from entry points, loading none)."""
+    from plug_vla.core.registry import SIMS
+
+    cls = type(env)
+    value = f"{cls.__module__}:{cls.__qualname__}"
+    for name in SIMS.names():
+        try:
+            if SIMS.entry(name).value == value:
+                return name
+        except Exception:  # a duplicate name: not ours to judge here
+            continue
+    return None
+
+
+def sidecar_episode(ep: Episode, index: int) -> dict[str, object]:
+    """One episode's entry of ``EPISODES_SIDECAR`` (floats of float32 actions survive JSON exactly)."""
+    out: dict[str, object] = {
+        "episode_index": index,
+        "seed": ep.seed,
+        "task_index": ep.task_index,
+        "instruction": ep.instruction,
+        "success": ep.success,
+        "length": len(ep.frames),
+    }
+    if ep.init_episode is not None:
+        out["init_episode"] = ep.init_episode
+    if ep.executed is not None:
+        out["executed_action"] = [[float(x) for x in a] for a in ep.executed]
+    return out
+
+
+def write_sidecar(root: Path, env: SimEnv, episodes: list[dict[str, object]]) -> Path:
+    """Write ``EPISODES_SIDECAR``: enough to reset ``env`` to every written episode's start."""
+    path = Path(root) / EPISODES_SIDECAR
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cfg = getattr(env, "config", None)
+    doc = {
+        "format": SIDECAR_FORMAT,
+        "writer": "plug_vla.data.record",
+        "sim": {
+            "name": sim_name(env),
+            "class": f"{type(env).__module__}:{type(env).__qualname__}",
+            "config": to_dict(cfg) if cfg is not None else {},
+        },
+        "episodes": episodes,
+    }
+    path.write_text(json.dumps(doc, indent=1) + "\n")
+    return path
 
 
 # worker processes: one env each, built once by the initializer ---------------------------------
@@ -228,6 +305,7 @@ def record_dataset(
         )
         keys = list(features)
         report = RecordReport(root, repo_id, 0, 0, 0, [], [], 0.0, 0.0, 0, encoder.vcodec)
+        sidecar: list[dict[str, object]] = []  # EPISODES_SIDECAR's entries, in episode order
         timing: list[float] = []
         bar = tqdm(total=episodes, desc=f"record {repo_id}", unit="ep", disable=not progress)
         stream = _episodes(env, env_factory, _jobs(seeds, tasks), workers, timing)
@@ -244,6 +322,7 @@ def record_dataset(
                     for fr in ep.frames:
                         ds.add_frame({**{k: fr[k] for k in keys}, "task": ep.instruction})
                     ds.save_episode()
+                    sidecar.append(sidecar_episode(ep, report.episodes_written))
                     report.seeds_written.append(ep.seed)
                     report.episodes_written += 1
                     report.frames += len(ep.frames)
@@ -255,6 +334,7 @@ def record_dataset(
             stream.close()
             bar.close()
             ds.finalize()
+            write_sidecar(root, env, sidecar)
     finally:
         env.close()
     if report.episodes_written < episodes:

@@ -4,6 +4,7 @@ and feeds DemoArm's encode / decode."""
 from __future__ import annotations
 
 import functools
+import json
 import os
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from plug_vla.core.contracts import ActionChunk
-from plug_vla.data.record import RecordReport, record_dataset, rollout_expert
+from plug_vla.data.record import EPISODES_SIDECAR, RecordReport, record_dataset, rollout_expert
 from plug_vla.embodiments.demo_arm import DemoArm
 from plug_vla.sims.mujoco.env import MujocoPickEnv, MujocoPickEnvConfig
 
@@ -113,6 +114,14 @@ def test_failures_are_counted_and_optionally_written(tmp_path: Path) -> None:
     )
     assert rep.seeds_written == [1, 2] and rep.frames == 8 and rep.expert_success_rate == 0.0
     assert set(rep.per_task) == {"pick up the blue cube"}
+    side = json.loads((tmp_path / "b" / EPISODES_SIDECAR).read_text())  # what plug-vla replay resets from
+    assert [
+        (e["episode_index"], e["seed"], e["task_index"], e["success"], e["length"]) for e in side["episodes"]
+    ] == [
+        (0, 1, 1, False, 4),
+        (1, 2, 1, False, 4),
+    ]
+    assert side["sim"]["name"] == "mujoco" and side["sim"]["config"]["max_steps"] == 4
     with pytest.raises(FileExistsError):
         record_dataset(short, tmp_path / "b", REPO, episodes=1, seeds=[1], progress=False)
 
@@ -129,6 +138,9 @@ def test_worker_processes_write_the_same_data(recorded: tuple[Path, RecordReport
         a = torch.stack([one.hf_dataset[i][key] for i in range(n)])
         b = torch.stack([two.hf_dataset[i][key] for i in range(n)])
         assert torch.equal(torch.as_tensor(a), torch.as_tensor(b)), key
+    # the sidecar's seeds, tasks and executed (noisy) actions do not depend on the workers either
+    side = [json.loads((r / EPISODES_SIDECAR).read_text())["episodes"] for r in (root, tmp_path / "w")]
+    assert side[1] == side[0][:2] and all("executed_action" in e for e in side[1])
 
 
 def test_an_unpicklable_factory_falls_back_to_this_process(tmp_path: Path) -> None:
