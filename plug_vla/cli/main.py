@@ -534,6 +534,7 @@ def _extra_commands() -> list[Any]:
         ("plug_vla.importers.cli", "add_parser"),
         ("plug_vla.evaluation.predict", "add_parser"),
         ("plug_vla.evaluation.report", "add_parser"),
+        ("plug_vla.cli.chat", "add_parser"),
         ("plug_vla.evaluation.replay", "add_parser"),
     ):
         try:
