@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -77,10 +78,9 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):  
 # its module fixtures, stay on one worker. The files that take minutes go first, longest first, so
 # that neither worker is left finishing one of them alone at the end; the rest keep their order.
 SLOW_FIRST = (
-    "tests/serve/test_trained_parity.py",  # the demo recipe trained once (1500 steps), then 12 x 4 episodes
+    "tests/test_recipes.py",  # every recipe trained 2 steps and run once
     "tests/interop/test_lerobot_rollout.py",
     "tests/interop/test_lerobot_baseline.py",
-    "tests/test_recipes.py",
     "tests/sims/test_libero_protocol.py",
     "tests/test_wheel.py",
     "tests/test_faults.py",
@@ -175,12 +175,17 @@ def run_py(
 
 # -- one generated dataset and one trained demo policy per test session ---------------------------
 
-# The trained demo policy that tests share (server parity, eval, resume): the README demo's data and
-# training budget (~9 minutes of a CI run on 2 cores). CPU training is not bit-reproducible, so each
-# session trains a fresh draw (docs/EVAL.md, "Run-to-run spread"); tests/serve/test_trained_parity.py
-# asks for half of its 12 seeds and a gap to the other-instruction control; see docs/TESTING.md.
+# The trained demo policy that tests share (server parity, eval through the server): the README demo's
+# recipe at its own budget on the demo's recording. Training it takes about 20 minutes of a 2-core
+# machine, more than half of what the whole suite may spend, so the suite evaluates the draw committed
+# in tests/fixtures/demo_policy/ (made by its make_fixture.sh, the same command as below);
+# PLUG_VLA_TRAIN_DEMO=1 trains a fresh draw instead (CPU training is not bit-reproducible: docs/EVAL.md,
+# "Run-to-run spread"). tests/serve/test_trained_parity.py asks for half of its 12 seeds and a gap to
+# the other-instruction control; see docs/TESTING.md. `plug-vla demo` itself runs at a small size in
+# tests/cli/test_demo.py.
 DEMO_TEST_EPISODES = 300  # the demo's recording: 150 scenes x both instructions, ~3700 frames
 DEMO_TEST_STEPS = 1500  # the recipe's own budget
+DEMO_POLICY_FIXTURE = REPO / "tests" / "fixtures" / "demo_policy" / "policy"
 
 
 def _shared_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -244,22 +249,32 @@ def demo_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def demo_policy_dir(tmp_path_factory: pytest.TempPathFactory, demo_dataset: Path) -> Path:
-    """The demo recipe trained once per session through the real CLI; returns its policy directory."""
+def demo_policy_dir(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The demo recipe's trained policy directory: a copy of the committed draw (tests may write beside
+    it), or with PLUG_VLA_TRAIN_DEMO=1 one trained in this session through the real CLI."""
+    if os.environ.get("PLUG_VLA_TRAIN_DEMO", "") in ("", "0"):
+        dst = tmp_path_factory.mktemp("demo_policy") / "policy"
+        shutil.copytree(DEMO_POLICY_FIXTURE, dst)
+        return dst
+    demo_dataset = request.getfixturevalue("demo_dataset")
     with shared_dir(tmp_path_factory, "demo_run") as run:
         policy = run / "policy"
         if not (policy / "manifest.json").exists():
-            r = run_cli(
-                "train",
-                "demo/pick",
-                f"++data.datasets=[{{root: '{demo_dataset}', repo_id: local/demo_pick}}]",
-                f"++run.dir='{run}'",
-                f"trainer.max_steps={DEMO_TEST_STEPS}",
-                "trainer.enable_progress_bar=false",
-                timeout=1800,
-            )
+            r = run_cli(*demo_train_args(demo_dataset, run), timeout=3600)
             assert r.returncode == 0, r.stderr[-4000:]
     return policy
+
+
+def demo_train_args(dataset: Path, run: Path) -> list[str]:
+    """``plug-vla train`` as tests/fixtures/demo_policy/make_fixture.sh runs it."""
+    return [
+        "train",
+        "demo/pick",
+        f"++data.datasets=[{{root: '{dataset}', repo_id: local/demo_pick}}]",
+        f"++run.dir='{run}'",
+        f"trainer.max_steps={DEMO_TEST_STEPS}",
+        "trainer.enable_progress_bar=false",
+    ]
 
 
 @pytest.fixture(scope="session")

@@ -4,13 +4,15 @@ and far less often when the policy is told the scene's other cube. ``plug-vla ev
 the same full MuJoCo episodes through the server and agrees. Episodes replan as the demo recipe
 evaluates (``eval.replan_every``, 4 of the 8 actions).
 
-Why these bars: CPU training is not bit-reproducible, so the suite's policy is a fresh draw each
-run (docs/EVAL.md, "Run-to-run spread"). Without the stem FiLM most draws never learnt to read the
+Why these bars: CPU training is not bit-reproducible, so each draw of the demo policy differs
+(docs/EVAL.md, "Run-to-run spread"); the suite evaluates the draw committed in
+tests/fixtures/demo_policy/ (its make_fixture.sh trains it, ~20 minutes), and PLUG_VLA_TRAIN_DEMO=1
+trains a fresh one in the session instead. Without the stem FiLM most draws never learnt to read the
 instruction (38-50% held-out, the same with the other instruction); on these 12 seeds such a policy
 solves 7/12 both ways, so it passes a success bar alone but fails the gap (4 episodes). With it,
 the measured draws solve 100% held-out and 0% told the other cube.
 
-Uses tests/conftest.py's session ``demo_policy_dir`` (the demo recipe trained once per session).
+Uses tests/conftest.py's session ``demo_policy_dir``.
 """
 
 from __future__ import annotations
