@@ -43,6 +43,7 @@ from plug_vla.core.io import (
     atomic_dir,
     atomic_write_text,
     fault_point,
+    fsync_dir,
     fsync_tree,
     sha256_file,
     verify_manifest,
@@ -420,11 +421,7 @@ def save_sharded(trainer: L.Trainer, final: Path) -> None:
                 os.replace(final, old)
             os.replace(tmp, final)
             fault_point("after_rename")
-            fd = os.open(final.parent, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            fsync_dir(final.parent)
             if old is not None:
                 shutil.rmtree(old, ignore_errors=True)
     except BaseException:
