@@ -357,7 +357,11 @@ def test_train_two_steps_and_infer_once(
             env=env,
         )
         assert r.returncode == 0, r.stderr[-4000:]
-        summary = json.loads((tmp_path / "eval" / "summary.json").read_text())
+        # LIBERO writes <out>/<suite>/<checkpoint>/ (one suite here), the other sims <out>/ itself
+        (where,) = (tmp_path / "eval").rglob("summary.json")
+        if sim == "libero":
+            assert where.parent == tmp_path / "eval" / "libero_goal" / "policy", where
+        summary = json.loads(where.read_text())
         assert summary["n"] == 1
     else:
         r = run_cli("predict", str(policy), str(dataset), "--frames", "2", site=site, env=env)
