@@ -128,6 +128,26 @@ def _exchange(a: Path, b: Path) -> bool:
     return rc == 0
 
 
+def commit_dir(tmp: Path, final: Path) -> None:
+    """Move a written, synced directory into place: atomically over an existing ``final`` where the
+    kernel can exchange them (else the old one is set aside first), the parent synced, the old removed."""
+    old = None
+    fault_point("before_rename")
+    if final.exists():
+        if _exchange(tmp, final):  # one atomic step: `final` is the old or the new, never missing
+            old = tmp
+        else:  # no renameat2: a short window in which `final` is missing (the old one kept aside)
+            old = final.parent / f"{TMP_PREFIX}old-{final.name}-{os.getpid()}-{time.monotonic_ns()}"
+            os.replace(final, old)
+            os.replace(tmp, final)
+    else:
+        os.replace(tmp, final)
+    fault_point("after_rename")
+    fsync_dir(final.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
 @contextlib.contextmanager
 def atomic_dir(final: Path, overwrite: bool = True) -> Iterator[Path]:
     """Yield a temporary sibling to write into; on success fsync, manifest, and rename to ``final``."""
@@ -141,23 +161,9 @@ def atomic_dir(final: Path, overwrite: bool = True) -> Iterator[Path]:
         fault_point("after_write")
         fsync_tree(tmp)
         fault_point("after_fsync")
-        old = None
         if final.exists() and not overwrite:
             raise FileExistsError(final)
-        fault_point("before_rename")
-        if final.exists():
-            if _exchange(tmp, final):  # one atomic step: `final` is the old or the new, never missing
-                old = tmp
-            else:  # no renameat2: a short window in which `final` is missing (the old one kept aside)
-                old = final.parent / f"{TMP_PREFIX}old-{final.name}-{os.getpid()}-{time.monotonic_ns()}"
-                os.replace(final, old)
-                os.replace(tmp, final)
-        else:
-            os.replace(tmp, final)
-        fault_point("after_rename")
-        fsync_dir(final.parent)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        commit_dir(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -42,8 +42,8 @@ from plug_vla.core.io import (
     IntegrityError,
     atomic_dir,
     atomic_write_text,
+    commit_dir,
     fault_point,
-    fsync_dir,
     fsync_tree,
     sha256_file,
     verify_manifest,
@@ -414,16 +414,9 @@ def save_sharded(trainer: L.Trainer, final: Path) -> None:
             fault_point("after_write")
             fsync_tree(tmp)
             fault_point("after_fsync")
-            fault_point("before_rename")
-            old = None
-            if final.exists():  # an uncommitted directory of this step (a crash before `latest` moved)
-                old = final.parent / f"{TMP_PREFIX}old-{final.name}-{os.getpid()}-{time.monotonic_ns()}"
-                os.replace(final, old)
-            os.replace(tmp, final)
-            fault_point("after_rename")
-            fsync_dir(final.parent)
-            if old is not None:
-                shutil.rmtree(old, ignore_errors=True)
+            commit_dir(
+                tmp, final
+            )  # over an uncommitted directory of this step (a crash before `latest` moved)
     except BaseException:
         if rank == 0:
             shutil.rmtree(tmp, ignore_errors=True)
