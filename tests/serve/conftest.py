@@ -105,6 +105,16 @@ class ServeProcess:
     def url(self) -> str:
         return f"ws://{self.host}:{self.port}"
 
+    def wait_for(self, text: str, timeout: float = 30.0) -> str:
+        """The first log line holding ``text``: lines after the ready line arrive a moment later."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for line in list(self.lines):
+                if text in line:
+                    return line
+            time.sleep(0.05)
+        raise AssertionError(f"no log line with {text!r} in {timeout} s:\n" + "\n".join(self.lines[-40:]))
+
 
 def _clean_env() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower()}

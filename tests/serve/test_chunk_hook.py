@@ -41,7 +41,7 @@ def test_served_ensembling_is_acts_weighted_mean_of_distinct_chunks(
         f"ensemble_decay={decay}",
     )
     with start_serve(tiny_policy_dir, *chunking) as sp:
-        assert any("temporal ensembling: a chunk every 2 of 4" in line for line in sp.lines)
+        sp.wait_for("temporal ensembling: a chunk every 2 of 4")
         client = RemotePolicy(sp.url)
         try:
             replies = [client.predict_action(o, "pick the red cube") for o in observations]

@@ -138,7 +138,10 @@ def test_cli_eval_without_a_policy(tmp_path: Path) -> None:
     )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "maniskill" in r.stdout and "pick up the red cube" in r.stdout
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    # a sim with a suite name files its records as LIBERO's do: <out>/<suite>/<checkpoint>
+    where = tmp_path / "maniskill" / "no_policy"
+    assert f"records and videos: {where}" in r.stdout
+    summary = json.loads((where / "summary.json").read_text())
     assert summary["suites"]["expert"]["maniskill"]["success"] == 1.0
     assert summary["suites"]["zero"]["maniskill"]["success"] == 0.0
-    assert len(list((tmp_path / "episodes").glob("*.json"))) == 4
+    assert len(list((where / "episodes").glob("*.json"))) == 4
