@@ -201,7 +201,11 @@ BAD: list[tuple[str, Any, str]] = [
     ("int16 image", lambda ex: {**ex, "image": [ex["image"][0].astype(np.int16), ex["image"][1]]}, "dtype"),
     ("one image", lambda ex: {**ex, "image": ex["image"][:1]}, "2 images"),
     # another (H, W) is resized to the policy's (openpi's 224 px clients); another channel count is refused
-    ("four channels", lambda ex: {**ex, "image": [np.zeros((224, 224, 4), np.uint8), ex["image"][1]]}, "shape"),
+    (
+        "four channels",
+        lambda ex: {**ex, "image": [np.zeros((224, 224, 4), np.uint8), ex["image"][1]]},
+        "shape",
+    ),
     ("no lang", lambda ex: {"image": ex["image"]}, "lang"),
 ]
 
