@@ -8,9 +8,11 @@ manifest. Every consumer (eval, serve, resume-free fine-tuning) loads only that 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import logging
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -215,6 +217,60 @@ class VLAPolicy(L.LightningModule):
         if was_training:
             self.train()
         return out
+
+    @torch.no_grad()
+    def predict_actions(
+        self,
+        raw_obs: Sequence[Mapping[str, Any]],
+        instructions: Sequence[str],
+        generators: Sequence[torch.Generator | None] | None = None,
+        **sample_kwargs: Any,
+    ) -> list[np.ndarray]:
+        """Several raw observations (same keys and shapes, no batch dim) -> one (H, raw_action_dim)
+        chunk each, from ONE forward pass: a server's requests that arrive together.
+
+        Row i is what ``predict_action(raw_obs[i], instructions[i])`` returns alone: the rows are
+        stacked into one batch for the same ``Embodiment.encode``/backbone/head/decode. A head that
+        samples noise (flow, gr00t) draws ``randn(B, H, D)`` for the whole batch, which would make a
+        row depend on its batch; so each row's noise is drawn here, in row order, with the single
+        path's own call ``randn(1, H, D)`` from ``generators[i]`` (None: the global RNG) and handed
+        over as ``noise``. With the global RNG the rows get the noise consecutive single calls would
+        have got; with per-row generators a row's result does not depend on its batch at all."""
+        n = len(raw_obs)
+        if n != len(instructions) or (generators is not None and len(generators) != n):
+            raise ValueError(f"predict_actions: {n} observations, {len(instructions)} instructions")
+        if n == 0:
+            return []
+        keys = set(raw_obs[0])
+        if any(set(o) != keys for o in raw_obs[1:]):
+            raise ValueError("predict_actions: the observations do not all have the same keys")
+        was_training = self.training
+        if was_training:
+            self.eval()
+        used = set(self.embodiment.dataset_keys())
+        batch: dict[str, Any] = {  # encode_env's batch, B rows instead of one (np.stack checks shapes)
+            k: torch.as_tensor(np.stack([np.ascontiguousarray(np.asarray(o[k])) for o in raw_obs]))
+            for k in raw_obs[0]
+            if k in used
+        }
+        batch[self.embodiment.config.instruction_key] = [str(s) for s in instructions]
+        obs, _ = self.embodiment.encode(batch, with_target=False, _from_env=True)
+        if "noise" not in sample_kwargs and "noise" in inspect.signature(self.head.sample).parameters:
+            h, d = int(self.head.horizon), int(self.head.action_dim)
+            gens = generators if generators is not None else [None] * n
+            sample_kwargs["noise"] = torch.cat(
+                [torch.randn(1, h, d, generator=g, device=self.device) for g in gens]
+            )
+        chunk = self.predict_chunk(obs, **sample_kwargs)
+        state_raw = {
+            k.key: np.stack([np.asarray(o[k.key]) for o in raw_obs])
+            for k in self.embodiment.state_keys()
+            if k.key in keys
+        }
+        out = self.embodiment.decode(chunk, state_raw)
+        if was_training:
+            self.train()
+        return [out[i] for i in range(n)]
 
     # -- policy directory ---------------------------------------------------------------------------
     def save_policy_dir(

@@ -27,6 +27,18 @@ def _aliases(items: list[str]) -> dict[str, str]:
     return out
 
 
+def _at_least(low: float, kind: type) -> Any:
+    """argparse type: a number of ``kind`` >= ``low`` (a bad --max-batch fails before the model loads)."""
+
+    def parse(text: str) -> Any:
+        v = kind(text)
+        if v < low:
+            raise argparse.ArgumentTypeError(f"{text}: must be >= {low}")
+        return v
+
+    return parse
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     from plug_vla.compose.load import load_policy, resolve_policy_path
     from plug_vla.serve.protocol import Limits
@@ -49,6 +61,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         default_prompt=args.default_prompt, error_format=args.error_format, limits=limits,
         torch_threads=args.torch_threads, log_requests=not args.quiet,
         wire=args.wire, unnorm_key=args.unnorm_key, ckpt_path=str(source.path.resolve()),
+        max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms,
     )  # fmt: skip
     from plug_vla.heads.chunking import ChunkExecution
     from plug_vla.serve.chunk_hook import chunk_factory
@@ -165,5 +178,21 @@ def add_parser(sub: Any) -> None:
     s.add_argument("--max-frame-mb", type=float, default=32.0, help="largest request frame answered (MiB)")
     s.add_argument("--device", default="cpu", help="torch device of the policy (cpu, cuda, cuda:1)")
     s.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads")
+    s.add_argument(
+        "--max-batch",
+        type=_at_least(1, int),
+        default=8,
+        metavar="N",
+        help="requests of different connections waiting at the same time run as one forward pass of up "
+        "to N (each still gets the chunk it would get alone); 1: one request at a time",
+    )
+    s.add_argument(
+        "--batch-wait-ms",
+        type=_at_least(0, float),
+        default=2.0,
+        metavar="MS",
+        help="how long a request waits for other open connections' requests to join its batch (never "
+        "when all of them are already queued); 0: batch only what is already queued",
+    )
     s.add_argument("--quiet", action="store_true", help="no per-request timing log")
     s.set_defaults(fn=cmd_serve)

@@ -33,8 +33,11 @@ come in StarVLA's form.
 
 Frames above ``Limits.max_frame_bytes`` get a ``frame_too_large`` reply; frames above
 ``ServerConfig.hard_max_frame_bytes`` are cut off by websockets itself (close code 1009), which ends that
-connection only. Inference runs in one worker thread per server (one request at a time per model), so the
-event loop keeps answering pings, health checks and other connections while the model runs. Where a safety
+connection only. Inference runs in one worker thread per server, so the event loop keeps answering pings,
+health checks and other connections while the model runs. Requests from different connections that wait at
+the same time are run as one batched forward pass (``ServerConfig.max_batch``, ``batch_wait_ms``; see
+:meth:`PolicyServer._batch_loop`): each keeps its own chunking / safety filter, wire format and error reply,
+and its chunk is the one it would have got alone (``VLAPolicy.predict_actions``). Where a safety
 filter is configured (``plug-vla serve --safety``, see :mod:`plug_vla.serve.safety_hook`), each connection
 gets its own and every chunk passes through it before the reply; a reply never carries NaN or Inf.
 """
@@ -50,6 +53,7 @@ import math
 import threading
 import time
 import urllib.parse
+from collections import deque
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -120,6 +124,27 @@ class ServerConfig:
     wire: WireFormat = "auto"  # which message formats are answered (module docstring)
     unnorm_key: str | None = None  # StarVLA's statistics name for this policy (default: the embodiment's)
     ckpt_path: str | None = None  # the policy directory, for StarVLA's metadata
+    max_batch: int = 8  # requests of different connections run as one forward pass; 1: one at a time
+    # how long the first waiting request waits for other open connections' requests (0: batch only
+    # what is already queued); never waited when every open connection already has one queued
+    batch_wait_ms: float = 2.0
+
+
+@dataclass
+class _Job:
+    """One prepared request waiting for a forward pass, with its connection's own filter."""
+
+    raw: dict[str, np.ndarray]
+    prompt: str
+    action_filter: ActionFilter | None
+    conn: int
+    future: asyncio.Future[tuple[np.ndarray, float, int]]
+
+
+def _stack_key(raw: Mapping[str, Any]) -> tuple[tuple[str, tuple[int, ...], str], ...]:
+    """Requests with the same keys, shapes and dtypes stack into one batch (an absent optional camera,
+    CHW vs HWC images or float64 state each make their own group)."""
+    return tuple(sorted((k, tuple(np.shape(v)), np.asarray(v).dtype.str) for k, v in raw.items()))
 
 
 def resolve_aliases(
@@ -432,6 +457,14 @@ class PolicyServer:
         self._executor = ThreadPoolExecutor(
             1, thread_name_prefix="plug-vla-infer", initializer=self._init_worker
         )
+        if int(self.config.max_batch) < 1 or float(self.config.batch_wait_ms) < 0:
+            raise ValueError(
+                f"max_batch {self.config.max_batch} (>= 1) / batch_wait_ms {self.config.batch_wait_ms} (>= 0)"
+            )
+        self._pending: deque[_Job] = deque()
+        self._wake: asyncio.Event | None = None
+        self._batch_task: asyncio.Task[None] | None = None
+        self._open_conns = 0
         self._server: Server | None = None
         self._conn_ids = itertools.count(1)
         self.host: str = self.config.host
@@ -472,6 +505,11 @@ class PolicyServer:
             self._server.close()
             await self._server.wait_closed()
             self._server = None
+        if self._batch_task is not None:
+            self._batch_task.cancel()
+            self._batch_task = None
+        while self._pending:
+            self._pending.popleft().future.cancel()
         self._executor.shutdown(wait=False)
 
     def start_in_thread(self) -> ServerThread:
@@ -517,7 +555,9 @@ class PolicyServer:
         await ws.send(packb({**self.metadata, "error_format": fmt}))
         prev_total: float | None = None
         n = 0
-        conn = {"starvla": self.config.wire == "starvla"}  # errors in StarVLA's form once it spoke it
+        # errors in StarVLA's form once it spoke it; the id groups its queued requests (_others_may_send)
+        conn: dict[str, Any] = {"starvla": self.config.wire == "starvla", "id": cid}
+        self._open_conns += 1
         try:
             async for message in ws:
                 n += 1
@@ -530,13 +570,15 @@ class PolicyServer:
                     prev_total = (time.perf_counter() - t0) * 1000
                     if self.config.log_requests:
                         log.info(
-                            "conn %d req %d ok: decode %.2f ms, infer %.1f ms, total %.1f ms, %d bytes in",
+                            "conn %d req %d ok: decode %.2f ms, infer %.1f ms, total %.1f ms, %d bytes in, "
+                            "batch %d",
                             cid,
                             n,
                             timing["decode_ms"],
                             timing["infer_ms"],
                             prev_total,
                             len(message),
+                            int(timing.get("batch", 0)),
                         )
                 except ProtocolError as e:
                     log.warning("conn %d req %d refused [%s] %s", cid, n, e.type, e)
@@ -555,6 +597,10 @@ class PolicyServer:
                         await self._send_error(ws, fmt, "inference_error", msg, None)
         except websockets.ConnectionClosed as e:
             log.info("conn %d closed abnormally (%s)", cid, e)
+        finally:
+            self._open_conns -= 1
+            if self._wake is not None:  # a batch waiting for this connection need not wait any more
+                self._wake.set()
         log.info("conn %d closed after %d requests", cid, n)
 
     async def _send_error(
@@ -571,29 +617,33 @@ class PolicyServer:
             await ws.send(f"plug_vla server error [{kind}]{where} {message}")
 
     async def _answer(
-        self, message: str | bytes, action_filter: ActionFilter | None, conn: dict[str, bool] | None = None
+        self, message: str | bytes, action_filter: ActionFilter | None, conn: dict[str, Any] | None = None
     ) -> tuple[dict[str, Any], dict[str, float]]:
+        """One frame -> its reply and timing (``timing["batch"]``: the size of the forward pass it was in,
+        for the log only: the reply's ``server_timing`` keeps openpi's keys)."""
         t0 = time.perf_counter()
         obs = unpackb(message, self.config.limits)
         if self.config.wire == "starvla" or (self.config.wire == "auto" and starvla.is_starvla(obs)):
             if conn is not None:
                 conn["starvla"] = True
-            return await self._answer_starvla(obs, action_filter, t0)
+            return await self._answer_starvla(obs, action_filter, t0, conn)
         raw, prompt = self.spec.prepare(obs)
         decode_ms = (time.perf_counter() - t0) * 1000
-        loop = asyncio.get_running_loop()
-        actions, infer_ms = await loop.run_in_executor(
-            self._executor, self._infer, raw, prompt, action_filter
-        )
+        cid = int((conn or {}).get("id", 0))
+        actions, infer_ms, batch = await self._submit(raw, prompt, action_filter, cid)
         timing = {"infer_ms": infer_ms, "decode_ms": decode_ms}
         reply: dict[str, Any] = {"actions": actions, "server_timing": dict(timing)}
         report = getattr(action_filter, "last_report", None)
         if report is not None:
             reply["safety"] = report
-        return reply, timing
+        return reply, {**timing, "batch": float(batch)}
 
     async def _answer_starvla(
-        self, msg: dict[str, Any], action_filter: ActionFilter | None, t0: float
+        self,
+        msg: dict[str, Any],
+        action_filter: ActionFilter | None,
+        t0: float,
+        conn: dict[str, Any] | None = None,
     ) -> tuple[dict[str, Any], dict[str, float]]:
         """One StarVLA message -> its reply; a bad request is answered in StarVLA's error form."""
         rid = "default"
@@ -612,14 +662,18 @@ class PolicyServer:
             examples = starvla.check_payload(payload, [self.unnorm_key])
             items = [starvla.prepare_example(self.spec, ex, i) for i, ex in enumerate(examples)]
             decode_ms = (time.perf_counter() - t0) * 1000
-            loop = asyncio.get_running_loop()
-            chunks, infer_ms = [], 0.0
-            for raw, prompt in items:  # one chunk per example, in the one inference thread
-                actions, ms = await loop.run_in_executor(
-                    self._executor, self._infer, raw, prompt, action_filter
-                )
-                chunks.append(actions)
-                infer_ms += ms
+            cid = int((conn or {}).get("id", 0))
+            # the examples queue in order (the connection's filter sees them in order) and batch together
+            done = await asyncio.gather(
+                *(self._submit(raw, prompt, action_filter, cid) for raw, prompt in items),
+                return_exceptions=True,
+            )
+            for d in done:
+                if isinstance(d, BaseException):
+                    raise d
+            chunks = [d[0] for d in done]  # type: ignore[index]
+            infer_ms = max((d[1] for d in done), default=0.0)  # type: ignore[index]
+            batch = max((d[2] for d in done), default=0)  # type: ignore[index]
         except ProtocolError as e:
             return starvla.error_reply(rid, str(e), e.type, e.key), {"infer_ms": 0.0, "decode_ms": 0.0}
         except Exception as e:  # a policy failure: StarVLA's error form with the request's id, keep serving
@@ -629,26 +683,156 @@ class PolicyServer:
         timing = {"infer_ms": infer_ms, "decode_ms": decode_ms}
         reply = starvla.ok_reply(rid, np.stack(chunks))
         reply["server_timing"] = dict(timing)
-        return reply, timing
+        return reply, {**timing, "batch": float(batch)}
+
+    # -- batching ----------------------------------------------------------------------------------
+    async def _submit(
+        self, raw: dict[str, np.ndarray], prompt: str, action_filter: ActionFilter | None, conn: int
+    ) -> tuple[np.ndarray, float, int]:
+        """Queue one prepared request for the batcher; its (actions, infer_ms, batch size)."""
+        loop = asyncio.get_running_loop()
+        if self._batch_task is None or self._batch_task.done():
+            self._wake = asyncio.Event()
+            self._batch_task = loop.create_task(self._batch_loop(), name="plug-vla-batcher")
+        assert self._wake is not None
+        job = _Job(raw, prompt, action_filter, conn, loop.create_future())
+        self._pending.append(job)
+        self._wake.set()
+        return await job.future
+
+    def _others_may_send(self) -> bool:
+        """Whether some open connection has no request queued yet, so waiting could grow the batch."""
+        return len({j.conn for j in self._pending}) < self._open_conns
+
+    async def _batch_loop(self) -> None:
+        """Take what is queued (up to ``max_batch``), run it in the worker thread, repeat.
+
+        While a forward runs, new requests queue; the next batch takes them all at once. The first one
+        of a batch waits at most ``batch_wait_ms`` for more, and only while an open connection has
+        none queued, so a lone client never waits."""
+        assert self._wake is not None
+        loop = asyncio.get_running_loop()
+        cap = int(self.config.max_batch)
+        wait = float(self.config.batch_wait_ms) / 1000
+        while True:
+            while not self._pending:
+                self._wake.clear()
+                await self._wake.wait()
+            if cap > 1 and wait > 0:
+                deadline = loop.time() + wait
+                while len(self._pending) < cap and self._others_may_send():
+                    left = deadline - loop.time()
+                    if left <= 0:
+                        break
+                    self._wake.clear()
+                    try:
+                        async with asyncio.timeout(left):
+                            await self._wake.wait()
+                    except TimeoutError:
+                        break
+            jobs = [self._pending.popleft() for _ in range(min(cap, len(self._pending)))]
+            jobs = [j for j in jobs if not j.future.done()]  # a closed connection's
+            if not jobs:
+                continue
+            try:
+                results = await loop.run_in_executor(self._executor, self._infer_batch, jobs)
+            except asyncio.CancelledError:
+                for j in jobs:
+                    j.future.cancel()
+                raise
+            except Exception as e:  # the executor is shut down (closing)
+                results = [e] * len(jobs)
+            for j, res in zip(jobs, results, strict=True):
+                if j.future.done():
+                    continue
+                if isinstance(res, BaseException):
+                    j.future.set_exception(res)
+                else:
+                    j.future.set_result(res)
+
+    def _infer_batch(self, jobs: list[_Job]) -> list[tuple[np.ndarray, float, int] | BaseException]:
+        """Worker thread: one forward pass per group of stackable requests (``predict_actions``), then
+        each request's own filter and output checks in queue order. A request whose connection runs
+        the policy itself (RTC's ``plan``), or a policy without ``predict_actions``, runs alone. If a
+        batched forward fails, its requests run again one at a time, so each gets its own answer."""
+        chunks: list[np.ndarray | BaseException | None] = [None] * len(jobs)
+        ms = [0.0] * len(jobs)
+        sizes = [1] * len(jobs)
+        batched = getattr(self.policy, "predict_actions", None) if len(jobs) > 1 else None
+        groups: dict[Any, list[int]] = {}
+        for i, j in enumerate(jobs):
+            alone = batched is None or getattr(j.action_filter, "plan", None) is not None
+            groups.setdefault(("alone", i) if alone else _stack_key(j.raw), []).append(i)
+        for idx in groups.values():
+            if len(idx) > 1 and batched is not None:
+                t0 = time.perf_counter()
+                try:
+                    out = list(batched([jobs[i].raw for i in idx], [jobs[i].prompt for i in idx]))
+                    if len(out) != len(idx):
+                        raise ValueError(
+                            f"predict_actions returned {len(out)} chunks for {len(idx)} requests"
+                        )
+                except Exception as e:
+                    log.warning(
+                        "batched forward of %d requests failed (%s: %s); running them one at a time",
+                        len(idx), type(e).__name__, str(e)[:200],
+                    )  # fmt: skip
+                else:
+                    batch_ms = (time.perf_counter() - t0) * 1000
+                    for i, a in zip(idx, out, strict=True):
+                        chunks[i], ms[i], sizes[i] = np.asarray(a), batch_ms, len(idx)
+                    continue
+            for i in idx:
+                t0 = time.perf_counter()
+                try:
+                    chunks[i] = self._predict_one(jobs[i].raw, jobs[i].prompt, jobs[i].action_filter)
+                except Exception as e:
+                    chunks[i] = e
+                ms[i] = (time.perf_counter() - t0) * 1000
+        results: list[tuple[np.ndarray, float, int] | BaseException] = []
+        for i, j in enumerate(jobs):
+            c = chunks[i]
+            if isinstance(c, BaseException):
+                results.append(c)
+                continue
+            assert c is not None
+            t0 = time.perf_counter()
+            try:
+                actions = self._finish(c, j.raw, j.action_filter)
+            except Exception as e:
+                results.append(e)
+                continue
+            results.append((actions, ms[i] + (time.perf_counter() - t0) * 1000, sizes[i]))
+        return results
 
     def _infer(
         self, raw: dict[str, np.ndarray], prompt: str, action_filter: ActionFilter | None
     ) -> tuple[np.ndarray, float]:
         """Runs in the worker thread: the model, then the safety filter, then an output check."""
+        t0 = time.perf_counter()
+        actions = self._finish(self._predict_one(raw, prompt, action_filter), raw, action_filter)
+        return actions, (time.perf_counter() - t0) * 1000
+
+    def _predict_one(
+        self, raw: dict[str, np.ndarray], prompt: str, action_filter: ActionFilter | None
+    ) -> np.ndarray:
+        """One request alone: the policy's ``predict_action``, or the connection's RTC ``plan``."""
         from plug_vla.core.contracts import ContractError
 
-        t0 = time.perf_counter()
         plan = getattr(action_filter, "plan", None)  # RTC: the connection's executor runs the policy
         try:
             if plan is not None:
-                actions = np.asarray(plan(raw, prompt))
-            else:
-                actions = np.asarray(self.policy.predict_action(raw, prompt))
+                return np.asarray(plan(raw, prompt))
+            return np.asarray(self.policy.predict_action(raw, prompt))
         except ContractError as e:
             raise ProtocolError("bad_observation", str(e)) from None
-        if action_filter is not None and plan is None:
+
+    def _finish(
+        self, actions: np.ndarray, raw: dict[str, np.ndarray], action_filter: ActionFilter | None
+    ) -> np.ndarray:
+        """The connection's filter (unless its ``plan`` already applied it), then the output checks."""
+        if action_filter is not None and getattr(action_filter, "plan", None) is None:
             actions = np.asarray(action_filter(actions, raw))
-        infer_ms = (time.perf_counter() - t0) * 1000
         if actions.ndim != 2 or not math.prod(actions.shape):
             raise ProtocolError(
                 "bad_output", f"policy returned actions of shape {actions.shape}, expected (H, D)"
@@ -657,7 +841,7 @@ class PolicyServer:
             raise ProtocolError(
                 "non_finite_actions", "the policy produced NaN or Inf actions; nothing was sent"
             )
-        return np.ascontiguousarray(actions, dtype=np.float32), infer_ms
+        return np.ascontiguousarray(actions, dtype=np.float32)
 
 
 class ServerThread:
