@@ -78,6 +78,13 @@ class Backbone(nn.Module):
     def encode(self, obs: Observation, *, want_layer_kv: bool = False) -> Features:
         raise NotImplementedError
 
+    def accel_parts(self) -> dict[str, Any]:
+        """The methods ``encode`` runs that the generic fast path may compile in place, as
+        ``plug_vla.accel.parts.AccelPart`` by name; default: the child modules, not static."""
+        from plug_vla.accel.parts import child_parts
+
+        return child_parts(self)
+
     def preprocess_images(self, obs: Observation) -> dict[str, Tensor]:
         """uint8 camera images -> normalized float tensors at the backbone's size, masks applied."""
         p = self.preprocessing

@@ -715,6 +715,17 @@ class HFVLMBackbone(Backbone):
         fill as well (the recorded K/V make it unnecessary; tests compare the two)."""
         raise NotImplementedError
 
+    def accel_parts(self) -> dict[str, Any]:
+        """The prefix forward (vision tower and LLM): not static, the prompt's length follows the
+        instruction. Subclasses name finer parts."""
+        from plug_vla.accel.parts import AccelPart
+
+        return {
+            "prefix": AccelPart(
+                self, "forward_prefix", static=False, note="the prompt's length follows the instruction"
+            )
+        }
+
     # -- encode ---------------------------------------------------------------------------------
     def prefix_inputs(self, obs: Observation) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """(ids, valid, mask, position_ids, pixels) of one batch: text validity, token validity

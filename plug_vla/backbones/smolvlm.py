@@ -380,6 +380,20 @@ class SmolVLMBackbone(HFVLMBackbone):
         return (mask.long().cumsum(1) - 1).clamp_min(0)
 
     # -- forward ------------------------------------------------------------------------------
+    def accel_parts(self) -> dict[str, Any]:
+        """The vision tower + connector (fixed image size: static) and, except for the g0tiny prefix
+        (a loop over the LLM's layers of its own), the LLM, not static (prompt length, the state
+        token's step)."""
+        from plug_vla.accel.parts import AccelPart
+
+        parts = {"vision": AccelPart(self, "image_features", static=True)}
+        if not self.g0tiny:
+            parts["language_model"] = AccelPart(
+                self.language_model, "forward", static=False,
+                note="the prompt's length follows the instruction; the state token runs as a 1-token step",
+            )  # fmt: skip
+        return parts
+
     def image_features(self, pixels: Tensor) -> Tensor:
         """(n, 3, H, W) -> (n, tokens_per_camera, hidden): vision tower + pixel-shuffle connector."""
         m = self.vlm.model

@@ -443,6 +443,16 @@ class TimmBackbone(Backbone):
         pooled = (hidden * m).sum(1) / m.sum(1).clamp_min(1.0)
         return hidden[inverse], mask[inverse], pooled[inverse]
 
+    def accel_parts(self) -> dict[str, Any]:
+        """The vision tower (FiLM hooks inside) and the text model: fixed image size, text padded
+        to ``max_text_len``, so both are static for a given batch."""
+        from plug_vla.accel.parts import AccelPart
+
+        return {
+            "vision": AccelPart(self.vision, "forward", static=True),
+            "text": AccelPart(self.text, "forward", static=True),
+        }
+
     # -- work ---------------------------------------------------------------------------------
     def encode(self, obs: Observation, *, want_layer_kv: bool = False) -> Features:
         b, device = obs.batch_size, obs.device

@@ -257,6 +257,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     # chunking.mode=ensemble chunking.execute=1 ...: plug_vla.heads.chunking.ChunkExecution's fields
     chunk_node = {k.removeprefix("chunking."): v for k, v in kv.items() if k.startswith("chunking.")}
     kv = {k: v for k, v in kv.items() if not k.startswith("chunking.")}
+    # accel.mode=off accel.kernels=torch ...: plug_vla.accel.config.AccelConfig's fields, over the recipe's
+    accel_node = {k.removeprefix("accel."): v for k, v in kv.items() if k.startswith("accel.")}
+    kv = {k: v for k, v in kv.items() if not k.startswith("accel.")}
+    from plug_vla.accel.config import accel_config
+
+    accel_config(None, accel_node)  # a bad accel key fails before the policy loads
+    if accel_node and policy_dir is None:
+        raise ConfigError("accel.*: the policy runs in `plug-vla serve`; give it --accel KEY=VALUE there")
     sim_node: dict[str, Any] = {}
     opts = {k: v for k, v in kv.items() if k in EVAL_KEYS}
     for k, v in kv.items():
@@ -267,6 +275,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from plug_vla.evaluation.lerobot_policy import load_eval_policy
 
         policy = load_eval_policy(policy_dir)  # a plug_vla or a lerobot (ACT, Diffusion) policy directory
+        from plug_vla.accel.generic import accelerate
+
+        if accelerate(policy, accel_node) is not None and int(opts.get("workers", 0)) > 0:
+            print("accel: applies in this process; workers=N load their own eager copy of the policy")
     remote = None
     if args.server:
         from plug_vla.serve.client import RemotePolicy

@@ -30,23 +30,29 @@ def predict_frames(
     episodes: list[int] | None = None,
     seed: int = 0,
     plot: str | Path | None = None,
+    accel: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Sample one chunk at each of ``frames`` evenly spaced frames (<= 0: every frame) of
     ``episodes`` (default: the training split's validation episodes); returns chunks and errors.
 
     ``policy_dir``: a policy directory, a training checkpoint or a run directory
     (``plug_vla.compose.load``). ``root``: default the dataset the policy's recipe trained on.
-    ``plot``: a PNG path for the predicted-vs-recorded trajectories (None: no plot)."""
+    ``plot``: a PNG path for the predicted-vs-recorded trajectories (None: no plot).
+    ``accel``: overrides of the recipe's ``accel:`` section (``plug_vla.accel.config``)."""
     import torch
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from plug_vla.accel.config import accel_config
+    from plug_vla.accel.generic import accelerate
     from plug_vla.compose.load import load_policy, resolve_policy_path
     from plug_vla.core.contracts import ActionChunk
     from plug_vla.data.datamodule import FrameSource
 
+    accel_config(None, accel)  # a bad accel key fails before the model loads
     source = resolve_policy_path(policy_dir)
     policy = load_policy(source)
+    accelerate(policy, accel)
     recipe_data = dict((policy.meta.recipe if policy.meta else {}).get("data") or {})
     root = Path(root) if root is not None else _recipe_dataset(recipe_data, source.given)
     if not (root / "meta" / "info.json").is_file():
@@ -273,9 +279,15 @@ def default_plot_path(policy: str | Path) -> Path:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
+    from plug_vla.accel.config import accel_config, parse_overrides
+
+    accel = parse_overrides(args.accel)
+    accel_config(None, accel)  # a bad --accel fails before anything is read
     episodes = [int(e) for e in args.episodes.split(",")] if args.episodes else None
     plot = None if args.no_plot else (args.plot or default_plot_path(args.policy_dir))
-    out = predict_frames(args.policy_dir, args.dataset, args.repo_id, args.frames, episodes, args.seed, plot)
+    out = predict_frames(
+        args.policy_dir, args.dataset, args.repo_id, args.frames, episodes, args.seed, plot, accel
+    )
     from plug_vla.heads.chunking import ChunkExecution
 
     chunking = ChunkExecution.from_cli(args.chunking)
@@ -350,5 +362,13 @@ def add_parser(sub: Any) -> None:
         + ". With it, predict also replays every frame of the first --episodes episode (default "
         "0) in order through that chunk execution and reports `replay`: executed vs recorded actions, their "
         "L1 and jerk (plug_vla/evaluation/chunk_replay.py)",
+    )
+    s.add_argument(
+        "--accel",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="the fast path over the recipe's accel: section (plug_vla.accel.config.AccelConfig): "
+        "mode=auto|off|compile|graph, kernels=auto|triton|torch, backend=inductor|aot_eager|eager",
     )
     s.set_defaults(fn=cmd_predict)

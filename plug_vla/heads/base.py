@@ -66,6 +66,13 @@ class Head(nn.Module):
         inpaint the overlap with the previous chunk (real-time chunking); others may ignore them."""
         raise NotImplementedError
 
+    def accel_parts(self) -> dict[str, Any]:
+        """The methods ``sample`` runs that the generic fast path may compile in place, as
+        ``plug_vla.accel.parts.AccelPart`` by name; default: the child modules, not static."""
+        from plug_vla.accel.parts import child_parts
+
+        return child_parts(self)
+
     def fit(self, action_chunks: Tensor) -> None:
         """Fit data-dependent parts (only when ``needs_fit``) on normalized chunks (N, H, D)."""
 

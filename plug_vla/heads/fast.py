@@ -292,6 +292,22 @@ class FastHead(Head):
         if self.tokenizer.fitted:
             self.tokenizer.save(path)
 
+    def accel_parts(self) -> dict[str, Any]:
+        """Own decoder: its memory (once per chunk, static) and its token step, which is not static
+        (the KV cache grows by one token per step). With a VLM the tokens are decoded by the
+        backbone's language model, the backbone's part."""
+        from plug_vla.accel.parts import AccelPart
+
+        if self.decoder is None:
+            return {}
+        return {
+            "memory": AccelPart(self.decoder, "memory", static=True),
+            "decode_step": AccelPart(
+                self.decoder, "forward", static=False,
+                note="the KV cache grows by one token per step (no static KV cache yet)",
+            ),
+        }  # fmt: skip
+
     # -- token plumbing --------------------------------------------------------------------------
     def _teacher_forcing(self, actions: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """Chunks -> decoder inputs [BOS, ids] and targets [ids, EOS] (padded with IGNORE)."""

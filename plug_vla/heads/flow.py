@@ -404,6 +404,20 @@ class FlowHead(Head):
             )
         return self.expert.context(features.layer_kv, features.mask, state)
 
+    def accel_parts(self) -> dict[str, Any]:
+        """The denoising step (run ``num_steps`` times per chunk, same shapes each time) and, for
+        the generic patterns, the prefix K/V projections run once per chunk."""
+        from plug_vla.accel.parts import AccelPart
+
+        if self.g0tiny:
+            return {"denoise_step": AccelPart(self.expert, "velocity", static=True)}
+        if self.smolvla:  # the state token runs through the backbone's LM (its own part)
+            return {"denoise_step": AccelPart(self, "smolvla_velocity", static=True)}
+        return {
+            "prefix_kv": AccelPart(self, "prefix_kv", static=True),
+            "denoise_step": AccelPart(self, "velocity", static=True),
+        }
+
     # -- pattern "smolvla" -------------------------------------------------------------------------
     def smolvla_context(self, features: Features, state: Tensor) -> SmolVLAContext:
         """Append the state token to the prefix through the backbone LM, then project every expert

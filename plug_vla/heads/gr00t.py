@@ -189,6 +189,16 @@ class Gr00tHead(Head):
         ctx = self.context(features)
         return [blk.kv(ctx) if blk.cross else None for blk in self.blocks]
 
+    def accel_parts(self) -> dict[str, Any]:
+        """The DiT's cross-attention K/V (once per chunk) and its denoising step (``num_steps`` times,
+        same shapes each time)."""
+        from plug_vla.accel.parts import AccelPart
+
+        return {
+            "context": AccelPart(self, "context_kv", static=True),
+            "denoise_step": AccelPart(self, "velocity", static=True),
+        }
+
     def embodiment(self, obs: Observation) -> Tensor:
         b = obs.batch_size
         if obs.embodiment_id is None:

@@ -134,6 +134,12 @@ class OFTHead(Head):
         hidden = hidden.reshape(b, self.horizon, -1)  # step_dim: (B, H, D * hidden)
         return self.action_mlp(hidden)
 
+    def accel_parts(self) -> dict[str, Any]:
+        """The whole head is one parallel decoder pass (``predict``): static for a given batch."""
+        from plug_vla.accel.parts import AccelPart
+
+        return {"decode": AccelPart(self, "predict", static=True)}
+
     def loss(self, features: Features, obs: Observation, target: ActionTarget) -> HeadLoss:
         target.check(self.horizon, self.action_dim)
         return l1_regression_loss(self.predict(features, obs), target)

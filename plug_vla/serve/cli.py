@@ -49,11 +49,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.torch_threads)
+    from plug_vla.accel.config import accel_config, parse_overrides
+    from plug_vla.accel.generic import accelerate
+
+    accel = parse_overrides(args.accel)
+    accel_config(None, accel)  # a bad --accel fails before the model loads
     source = resolve_policy_path(args.policy_dir)  # a policy directory, checkpoint or run directory
     if source.note:
         print(f"policy: {source.note}", flush=True)
     policy = load_policy(source, map_location=args.device)
     policy.to(args.device)
+    accelerate(policy, accel, args.device)  # the recipe's accel: section with --accel on top
     limits = Limits(max_frame_bytes=int(args.max_frame_mb * 2**20))
     cfg = ServerConfig(
         host=args.host, port=args.port, api_key=args.api_key or os.environ.get(API_KEY_ENV) or None,
@@ -153,6 +159,15 @@ def add_parser(sub: Any) -> None:
         help=CLI_HELP + ". With it, each connection's replies are stitched by plug_vla.serve.chunk_hook: "
         "every reply holds the `execute` actions to run next (the client runs them all, then asks again); "
         "without it, every reply is the whole chunk. mode=rtc is refused (it needs the head in process)",
+    )
+    s.add_argument(
+        "--accel",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="the fast path (plug_vla.accel.config.AccelConfig), over the recipe's accel: section: "
+        "mode=auto|off|compile|graph (auto: graph/compile on CUDA, off on the CPU), kernels=auto|triton|torch, "
+        "backend=inductor|aot_eager|eager, skip=[head.denoise_step]; what applied is printed at start",
     )
     s.add_argument("--default-prompt", default=None, help="instruction used when a request sends none")
     s.add_argument(

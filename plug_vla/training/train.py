@@ -23,6 +23,7 @@ from typing import Any, Literal
 
 import lightning as L
 
+from plug_vla.accel.config import AccelConfig, accel_config, train_note
 from plug_vla.core.config import ConfigError, bind
 from plug_vla.data.datamodule import DataConfig
 from plug_vla.heads.chunking import ChunkExecution
@@ -112,6 +113,7 @@ SECTIONS: dict[str, type] = {
     "eval": EvalConfig,
     "run": RunConfig,
     "init": InitConfig,
+    "accel": AccelConfig,  # read by serve / eval / predict from the saved recipe; train validates it
 }
 WEIGHT_KEYS = ("pretrained", "tokenizer")  # component keys that name a local model folder
 
@@ -226,6 +228,7 @@ KNOWN_KEYS = (
     "source",
     "tokenizer",
     "init",
+    "accel",
 )
 
 
@@ -475,6 +478,8 @@ def train(
     from plug_vla.training.faults import fault_callbacks
 
     p = prepare(cfg)
+    if note := train_note(accel_config(p.cfg)):
+        log.warning(note)
     if p.run.threads:
         torch.set_num_threads(p.run.threads)
     L.seed_everything(p.run.seed, workers=True, verbose=False)
