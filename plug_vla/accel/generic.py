@@ -2,7 +2,7 @@
 
 Why in place: the fast path must be the modules themselves (issue 22), so a model change is made
 once. Each component declares the methods ``predict_action`` runs (``accel_parts``, see
-``plug_vla.accel.parts``); ``apply_accel`` replaces each with ``torch.compile`` of that same bound
+``plug_vla.core.accel_parts``); ``apply_accel`` replaces each with ``torch.compile`` of that same bound
 method (an instance attribute shadowing the class's; the weights are the module's own, nothing is
 copied), with CUDA-graph capture (inductor's ``reduce-overhead``) for parts whose shapes are
 static. ``remove_accel`` (and ``mode: off``) deletes those attributes: the eager reference again.
@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from plug_vla.accel.config import AccelConfig
-from plug_vla.accel.parts import AccelPart
+from plug_vla.core.accel_parts import AccelPart
 from plug_vla.core.config import ConfigError
 
 __all__ = ["AccelReport", "PartResult", "apply_accel", "policy_parts", "remove_accel"]

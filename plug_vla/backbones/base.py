@@ -80,8 +80,8 @@ class Backbone(nn.Module):
 
     def accel_parts(self) -> dict[str, Any]:
         """The methods ``encode`` runs that the generic fast path may compile in place, as
-        ``plug_vla.accel.parts.AccelPart`` by name; default: the child modules, not static."""
-        from plug_vla.accel.parts import child_parts
+        ``plug_vla.core.accel_parts.AccelPart`` by name; default: the child modules, not static."""
+        from plug_vla.core.accel_parts import child_parts
 
         return child_parts(self)
 

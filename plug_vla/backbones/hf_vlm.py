@@ -718,7 +718,7 @@ class HFVLMBackbone(Backbone):
     def accel_parts(self) -> dict[str, Any]:
         """The prefix forward (vision tower and LLM): not static, the prompt's length follows the
         instruction. Subclasses name finer parts."""
-        from plug_vla.accel.parts import AccelPart
+        from plug_vla.core.accel_parts import AccelPart
 
         return {
             "prefix": AccelPart(

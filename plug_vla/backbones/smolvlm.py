@@ -384,7 +384,7 @@ class SmolVLMBackbone(HFVLMBackbone):
         """The vision tower + connector (fixed image size: static) and, except for the g0tiny prefix
         (a loop over the LLM's layers of its own), the LLM, not static (prompt length, the state
         token's step)."""
-        from plug_vla.accel.parts import AccelPart
+        from plug_vla.core.accel_parts import AccelPart
 
         parts = {"vision": AccelPart(self, "image_features", static=True)}
         if not self.g0tiny:

@@ -446,7 +446,7 @@ class TimmBackbone(Backbone):
     def accel_parts(self) -> dict[str, Any]:
         """The vision tower (FiLM hooks inside) and the text model: fixed image size, text padded
         to ``max_text_len``, so both are static for a given batch."""
-        from plug_vla.accel.parts import AccelPart
+        from plug_vla.core.accel_parts import AccelPart
 
         return {
             "vision": AccelPart(self.vision, "forward", static=True),

@@ -296,7 +296,7 @@ class FastHead(Head):
         """Own decoder: its memory (once per chunk, static) and its token step, which is not static
         (the KV cache grows by one token per step). With a VLM the tokens are decoded by the
         backbone's language model, the backbone's part."""
-        from plug_vla.accel.parts import AccelPart
+        from plug_vla.core.accel_parts import AccelPart
 
         if self.decoder is None:
             return {}

@@ -407,7 +407,7 @@ class FlowHead(Head):
     def accel_parts(self) -> dict[str, Any]:
         """The denoising step (run ``num_steps`` times per chunk, same shapes each time) and, for
         the generic patterns, the prefix K/V projections run once per chunk."""
-        from plug_vla.accel.parts import AccelPart
+        from plug_vla.core.accel_parts import AccelPart
 
         if self.g0tiny:
             return {"denoise_step": AccelPart(self.expert, "velocity", static=True)}

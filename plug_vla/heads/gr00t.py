@@ -192,7 +192,7 @@ class Gr00tHead(Head):
     def accel_parts(self) -> dict[str, Any]:
         """The DiT's cross-attention K/V (once per chunk) and its denoising step (``num_steps`` times,
         same shapes each time)."""
-        from plug_vla.accel.parts import AccelPart
+        from plug_vla.core.accel_parts import AccelPart
 
         return {
             "context": AccelPart(self, "context_kv", static=True),

@@ -136,7 +136,7 @@ class OFTHead(Head):
 
     def accel_parts(self) -> dict[str, Any]:
         """The whole head is one parallel decoder pass (``predict``): static for a given batch."""
-        from plug_vla.accel.parts import AccelPart
+        from plug_vla.core.accel_parts import AccelPart
 
         return {"decode": AccelPart(self, "predict", static=True)}
 
