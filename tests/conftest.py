@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from tests import forked_cli
+
 REPO = Path(__file__).resolve().parents[1]
 DISTS = REPO / "tests" / "fixtures" / "dists"
 PLUGINS = REPO / "plugins"
@@ -147,12 +149,18 @@ def run_cli(
     env: dict[str, str] | None = None,
     cwd: Path | None = None,
     timeout: float = 900,
+    cold: bool = False,
 ) -> subprocess.CompletedProcess[str]:
-    """Run ``plug-vla`` as a user would (a fresh process, optional extra site folder)."""
+    """Run ``plug-vla`` as a user would (a fresh process, optional extra site folder).
+
+    The process is forked from a server that has torch, Lightning and transformers imported
+    (tests/forked_cli.py); ``cold=True`` or ``PLUG_VLA_TEST_FORK=0`` starts ``python -m plug_vla.cli``."""
     e = dict(os.environ)
     if site is not None:
         e["PYTHONPATH"] = os.pathsep.join([str(site), e.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     e.update(env or {})
+    if not cold and forked_cli.enabled():
+        return forked_cli.run(args, e, cwd or REPO, timeout)
     return subprocess.run(
         [sys.executable, "-m", "plug_vla.cli", *args],
         capture_output=True,

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from plug_vla.training.checkpoint import load_checkpoint
-from tests.conftest import REPO
+from tests.conftest import REPO, run_cli
 
 FAST = [
     "backbone.preset=tiny",
@@ -52,13 +52,7 @@ def _history(ckpt: Path) -> list[int]:
 
 def test_eval_rows_and_videos_at_k_and_2k(tiny_demo_dataset: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
-    r = subprocess.run(
-        _cmd(tiny_demo_dataset, run, "trainer.max_steps=6", "eval.every_n_steps=3"),
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=900,
-    )
+    r = run_cli(*_cmd(tiny_demo_dataset, run, "trainer.max_steps=6", "eval.every_n_steps=3")[3:])
     assert r.returncode == 0, r.stderr[-3000:]
     assert _eval_rows(run) == [3, 6]
     for step in (3, 6):
@@ -96,13 +90,7 @@ def test_kill_and_resume_neither_repeats_nor_skips(tiny_demo_dataset: Path, tmp_
     proc.wait()
     assert not (run / "eval" / "step0000040.json").exists(), "the run finished before it was killed"
     assert _history(ckpt) == [20]
-    r = subprocess.run(
-        _cmd(tiny_demo_dataset, run, *args, "run.resume=auto"),
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=900,
-    )
+    r = run_cli(*_cmd(tiny_demo_dataset, run, *args, "run.resume=auto")[3:])
     assert r.returncode == 0, r.stderr[-3000:]
     assert _history(run / "checkpoints" / latest.read_text().strip()) == [20, 40]
     assert (run / "eval" / "step0000020.mp4").exists() and (run / "eval" / "step0000040.mp4").exists()

@@ -34,6 +34,7 @@ from plug_vla.training.checkpoint import (
     find_resume,
     load_checkpoint,
 )
+from tests import forked_cli
 from tests.conftest import REPO
 
 NAN_STEP = 6
@@ -59,10 +60,7 @@ def train(
 ) -> subprocess.CompletedProcess[str]:
     e = {k: v for k, v in os.environ.items() if not k.startswith("PLUG_VLA_FAULT")}
     e.update({"PLUG_VLA_FAULT_NAN_AT": str(NAN_STEP), **(env or {})})
-    cmd = [
-        sys.executable,
-        "-m",
-        "plug_vla.cli",
+    args = [
         "train",
         "demo/pick",
         f"++data.datasets=[{{root: '{ds}', repo_id: local/demo_pick}}]",
@@ -70,6 +68,9 @@ def train(
         *ARGS,
         *extra,
     ]
+    if forked_cli.enabled():  # its own process all the same: the SIGKILL ends it, not the test
+        return forked_cli.run(args, e, REPO, 1200)
+    cmd = [sys.executable, "-m", "plug_vla.cli", *args]
     return subprocess.run(cmd, capture_output=True, text=True, env=e, cwd=REPO, timeout=1200)
 
 

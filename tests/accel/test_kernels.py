@@ -130,6 +130,7 @@ from pathlib import Path
 import numpy as np, torch
 sys.path.insert(0, "bench")
 import g0tiny_common as C
+C.STEPS = 2  # 2 denoising steps run every kernel the bench's 10 do, in a fifth of the interpreted time
 from plug_vla.accel import kernels as K
 from plug_vla.accel.smolvla import SmolVLAEngine
 if sys.argv[2] == "split":  # what the interpreter runs is each list's first choice: split-K first
@@ -153,10 +154,10 @@ print("RESULT", float(np.abs(a - b).max()), float(np.abs(a).max()), left, len(K.
 @pytest.mark.skipif(K.triton is None, reason="triton not installed")
 @pytest.mark.parametrize("first", ["looped", "split"])
 def test_engine_chunk_through_the_interpreted_kernels(tmp_path: Path, first: str) -> None:
-    """The bench's tiny G0Tiny (2 joint + 2 cross expert layers, 32-step chunk, 10 steps): the
+    """The bench's tiny G0Tiny (2 joint + 2 cross expert layers, 32-step chunk, 2 of its 10 steps): the
     engine with ``expert_kernels="triton", llm_kernels=True`` running the Triton code gives the
     default engine's chunk,
-    through the one-block kernels or the split-K ones (every product and attention split, ~1,000
+    through the one-block kernels or the split-K ones (every product and attention split, ~200
     launches sharing the counts, all back at zero after the chunk)."""
     out = interpreted(ENGINE_CHECK, str(tmp_path), first)
     line = next(x for x in out.splitlines() if x.startswith("RESULT"))
