@@ -77,14 +77,18 @@ fi
 [ -x "$VENV/bin/python" ] || { log "creating venv with $PY"; "$PY" -m venv "$VENV"; }
 
 stamp="$VENV/.plug_vla_stamp"
-want=$(cat pyproject.toml plugins/*/pyproject.toml scripts/constraints.txt 2>/dev/null | sha256sum | cut -c1-16)
+# "bytecode": venvs made before uv compiled the .pyc files are rebuilt once
+want=$( (echo bytecode; cat pyproject.toml plugins/*/pyproject.toml scripts/constraints.txt) 2>/dev/null | sha256sum | cut -c1-16)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   # uv installs the ~9 GB of packages (torch, lerobot, the simulators) in parallel and links them from its
   # cache: about 2 minutes on 2 cores once the cache is warm, where one pip command took 9-12. The
   # versions are pinned by scripts/constraints.txt (the set the suite passes with).
   log "uv pip install (one command, pinned by scripts/constraints.txt; a cold cache downloads ~4 GB)"
   "$VENV/bin/python" -m pip install -q "uv==0.13.15"
-  "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" -c scripts/constraints.txt pip -e ".[sims,dev]"
+  # --compile-bytecode: uv writes no .pyc by default, and where PYTHONDONTWRITEBYTECODE is set (CI
+  # containers) Python never writes them either, so every process compiled torch, transformers and
+  # Lightning from source again: `import lightning, transformers` took 56 s without .pyc, 28 s with
+  "$VENV/bin/uv" pip install -q --compile-bytecode --python "$VENV/bin/python" -c scripts/constraints.txt pip -e ".[sims,dev]"
   # lerobot's plugin discovery finds these by distribution name (lerobot-rollout --policy.type=plug_vla,
   # --robot.type=plug_vla_sim); their dependencies are the ones just installed
   "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" --no-deps --no-build-isolation \
