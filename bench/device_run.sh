@@ -11,7 +11,8 @@
 #            .whl/device/anchor): lerobot's SmolVLA bf16, batch 1       -> anchor.json
 #   g0tiny-infer | g0tiny-train [ARGS...]   bench/g0tiny_{infer,train}.py (what bench/g0tiny_device.sh
 #            ran), ARGS up to the next WHAT                             -> g0tiny_{infer,train}.log
-#   smoke    = accel serve anchor at tiny sizes on the CPU (DR_SIZE=tiny DR_DEVICE=cpu): the local check
+#   smoke    = accel serve at tiny sizes on the CPU (DR_SIZE=tiny DR_DEVICE=cpu): the local check (add
+#            anchor for the baseline too: it builds the full 450M SmolVLA, minutes on a small CPU)
 # Always: env.txt (card, driver, torch / transformers / lerobot versions, entry points found) and
 # run.log (everything printed). At most 8 files come back from a device call: these are 7.
 #
@@ -43,7 +44,7 @@ exec > >(tee -a "$OUT/run.log") 2>&1
 if [ "${1:-}" = smoke ]; then
   shift
   SIZE=tiny DEV=cpu
-  set -- accel serve anchor "$@"
+  set -- accel serve "$@"
 fi
 
 [ -d "$W" ] || { echo "device_run: no $W: run bench/device_bundle.sh first (and carry .whl/device)"; exit 9; }
