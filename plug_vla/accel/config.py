@@ -12,7 +12,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from plug_vla.core.config import ConfigError, bind
+from plug_vla.core.config import bind, parse_key_values
 
 __all__ = ["AccelConfig", "accel_config", "parse_overrides"]
 
@@ -46,18 +46,8 @@ class AccelConfig:
 
 
 def parse_overrides(items: Sequence[str], flag: str = "--accel") -> dict[str, Any]:
-    """``["mode=off", "accel.kernels=torch"]`` -> ``{"mode": "off", "kernels": "torch"}``; values
-    are YAML (``skip=[backbone.vision]``). A malformed item names itself and ``flag``."""
-    import yaml
-
-    out: dict[str, Any] = {}
-    for it in items:
-        key, eq, value = it.partition("=")
-        key = key.strip().removeprefix("accel.")
-        if not eq or not key:
-            raise ConfigError(f"{flag} {it!r}: expected KEY=VALUE (e.g. {flag} mode=off)")
-        out[key] = yaml.safe_load(value)
-    return out
+    """``["mode=off", "accel.kernels=torch"]`` -> ``{"mode": "off", "kernels": "torch"}``."""
+    return parse_key_values(items, flag, "accel", "mode=off")
 
 
 def accel_config(

@@ -247,14 +247,7 @@ class VLAPolicy(L.LightningModule):
         was_training = self.training
         if was_training:
             self.eval()
-        used = set(self.embodiment.dataset_keys())
-        batch: dict[str, Any] = {  # encode_env's batch, B rows instead of one (np.stack checks shapes)
-            k: torch.as_tensor(np.stack([np.ascontiguousarray(np.asarray(o[k])) for o in raw_obs]))
-            for k in raw_obs[0]
-            if k in used
-        }
-        batch[self.embodiment.config.instruction_key] = [str(s) for s in instructions]
-        obs, _ = self.embodiment.encode(batch, with_target=False, _from_env=True)
+        obs = self.embodiment.encode_env_batch(raw_obs, instructions)
         if "noise" not in sample_kwargs and "noise" in inspect.signature(self.head.sample).parameters:
             h, d = int(self.head.horizon), int(self.head.action_dim)
             gens = generators if generators is not None else [None] * n

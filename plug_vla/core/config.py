@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from plug_vla.core.registry import did_you_mean
@@ -125,3 +125,19 @@ def to_dict(cfg: Any) -> dict[str, Any]:
         return v
 
     return conv(cfg)
+
+
+def parse_key_values(items: Sequence[str], flag: str, prefix: str, example: str) -> dict[str, Any]:
+    """A command's repeated ``FLAG KEY=VALUE`` items -> ``{key: value}``, values read as YAML
+    (``skip=[backbone.vision]``), an optional ``<prefix>.`` dropped from the key (``accel.mode=off``).
+    A malformed item is named with ``flag`` and an ``example``."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for it in items:
+        key, eq, value = it.partition("=")
+        key = key.strip().removeprefix(f"{prefix}.")
+        if not eq or not key:
+            raise ConfigError(f"{flag} {it!r}: expected KEY=VALUE, e.g. {flag} {example}")
+        out[key] = yaml.safe_load(value)
+    return out

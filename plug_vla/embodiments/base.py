@@ -462,12 +462,18 @@ class Embodiment:
 
     def encode_env(self, obs: Mapping[str, Any], instruction: str) -> Observation:
         """One raw simulator / robot observation (dataset keys, no batch dim) -> Observation (B=1)."""
+        return self.encode_env_batch([obs], [instruction])
+
+    def encode_env_batch(self, obs: Sequence[Mapping[str, Any]], instructions: Sequence[str]) -> Observation:
+        """Raw observations (same keys and shapes, no batch dim) -> one Observation of B = len(obs)
+        rows: a server's requests that arrive together (``np.stack`` refuses differing shapes)."""
         used = set(self.dataset_keys())
-        batch: dict[str, Any] = {}
-        for k, v in obs.items():
-            if k in used:
-                batch[k] = torch.as_tensor(np.ascontiguousarray(np.asarray(v))).unsqueeze(0)
-        batch[self.config.instruction_key] = [instruction]
+        batch: dict[str, Any] = {
+            k: torch.as_tensor(np.stack([np.ascontiguousarray(np.asarray(o[k])) for o in obs]))
+            for k in obs[0]
+            if k in used
+        }
+        batch[self.config.instruction_key] = [str(s) for s in instructions]
         o, _ = self.encode(batch, with_target=False, _from_env=True)
         return o
 

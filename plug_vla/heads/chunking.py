@@ -254,18 +254,9 @@ class ChunkExecution:
         None when the flag was not given. Values are YAML scalars; a bad key or value names it."""
         if not items:
             return None
-        import yaml
+        from plug_vla.core.config import parse_key_values
 
-        from plug_vla.core.config import ConfigError
-
-        node: dict[str, Any] = {}
-        for it in items:
-            k, eq, v = it.partition("=")
-            k = k.strip().removeprefix("chunking.")
-            if not eq or not k:
-                raise ConfigError(f"{flag} {it!r}: expected KEY=VALUE, e.g. {flag} mode=ensemble")
-            node[k] = yaml.safe_load(v)
-        return cls.from_options(node, None, where=flag)
+        return cls.from_options(parse_key_values(items, flag, "chunking", "mode=ensemble"), None, where=flag)
 
     def with_default_execute(self, replan_every: int | None) -> ChunkExecution:
         """This option with ``execute`` taken from the older ``replan_every`` where it names none

@@ -94,6 +94,20 @@ def served_policy_dir(tiny_policy_dir: Path) -> Path:
     return tiny_policy_dir
 
 
+class WrappedPolicy:
+    """A served policy's stand-in that delegates to the real one (what PolicyServer reads of it:
+    embodiment, head, backbone); subclasses change ``predict_action`` to inject a fault. It has no
+    ``predict_actions`` unless a subclass adds one, so the server runs it a request at a time."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy, self.embodiment, self.head, self.backbone = (
+            policy,
+            policy.embodiment,
+            policy.head,
+            policy.backbone,
+        )
+
+
 @dataclass
 class ServeProcess:
     proc: subprocess.Popen[str]

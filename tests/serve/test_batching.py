@@ -23,7 +23,7 @@ from plug_vla.serve import starvla
 from plug_vla.serve.client import RemoteError, RemotePolicy, open_websocket
 from plug_vla.serve.protocol import packb, unpackb
 from plug_vla.serve.server import PolicyServer, ServerConfig
-from tests.serve.conftest import ServeProcess, make_obs, start_serve, synthetic_stats
+from tests.serve.conftest import ServeProcess, WrappedPolicy, make_obs, start_serve, synthetic_stats
 
 WAIT_MS = 8000  # far above any thread start-up skew: requests sent together always batch together
 PROMPTS = ("pick up the red cube", "pick up the blue cube", "pick", "put the cube down")
@@ -200,16 +200,11 @@ def test_predict_actions_flow_noise_is_per_request(flow_policy: Any) -> None:
     assert not np.allclose(alone, other_noise, atol=1e-3)  # the noise matters, so the test can fail
 
 
-class _Recording:
+class _Recording(WrappedPolicy):
     """The tiny policy, recording batch sizes; a prompt of "explode" fails the forward it is in."""
 
     def __init__(self, policy: Any) -> None:
-        self.policy, self.embodiment, self.head, self.backbone = (
-            policy,
-            policy.embodiment,
-            policy.head,
-            policy.backbone,
-        )
+        super().__init__(policy)
         self.meta = getattr(policy, "meta", None)
         self.batches: list[int] = []
 

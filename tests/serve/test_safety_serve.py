@@ -13,7 +13,7 @@ from plug_vla.serve.protocol import packb
 from plug_vla.serve.safety_hook import load_safety, safety_factory
 from plug_vla.serve.server import PolicyServer, ServerConfig, ServerThread
 from tests.conftest import run_cli
-from tests.serve.conftest import make_obs
+from tests.serve.conftest import WrappedPolicy, make_obs
 from tests.serve.test_server import PROMPT, Conn
 
 # demo_arm actions: EEF target xyz (m) + gripper in {-1, 1}
@@ -71,16 +71,8 @@ def test_served_chunks_obey_the_filter_and_match_it_in_process(
         c.close()
 
 
-class _NaNPolicy:
+class _NaNPolicy(WrappedPolicy):
     """The tiny policy, except that the prompt 'nan' yields a chunk whose step 2 is NaN."""
-
-    def __init__(self, policy: Any) -> None:
-        self.policy, self.embodiment, self.head, self.backbone = (
-            policy,
-            policy.embodiment,
-            policy.head,
-            policy.backbone,
-        )
 
     def predict_action(self, raw: dict, prompt: str) -> np.ndarray:
         a = self.policy.predict_action(raw, PROMPT)

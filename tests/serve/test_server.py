@@ -18,7 +18,7 @@ from websockets.sync.client import ClientConnection
 from plug_vla.serve.client import RemoteError, RemotePolicy, open_websocket
 from plug_vla.serve.protocol import Limits, packb, unpackb
 from plug_vla.serve.server import ERROR_HEADER, PolicyServer, ServerConfig, ServerThread, resolve_aliases
-from tests.serve.conftest import make_obs
+from tests.serve.conftest import WrappedPolicy, make_obs
 
 PROMPT = "pick up the red cube"
 FRONT, WRIST, STATE = "observation.images.front", "observation.images.wrist", "observation.state"
@@ -288,16 +288,8 @@ def test_api_key(tiny_policy: Any, obs: dict) -> None:
         srv.stop()
 
 
-class _Flaky:
+class _Flaky(WrappedPolicy):
     """The tiny policy, except that the prompt 'explode' raises inside inference."""
-
-    def __init__(self, policy: Any) -> None:
-        self.policy, self.embodiment, self.head, self.backbone = (
-            policy,
-            policy.embodiment,
-            policy.head,
-            policy.backbone,
-        )
 
     def predict_action(self, raw: dict, prompt: str) -> np.ndarray:
         if prompt == "explode":
